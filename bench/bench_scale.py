@@ -62,19 +62,28 @@ def run_steps(folder: Path, work: Path, wh: Path) -> dict[str, dict]:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--km", type=float, nargs="+", default=[100.0, 1000.0])
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep surveys and work folders here; reuse surveys already there")
     args = ap.parse_args()
     from pipeline.synth import synth_survey
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench-scale-"))
+    tmp = args.keep or Path(tempfile.mkdtemp(prefix="bench-scale-"))
     results = {}
     try:
         for km in args.km:
-            folder = synth_survey(tmp / f"in{km:g}", km=km, seed=42, survey_id=f"SCALE-{km:g}")
+            folder = tmp / f"in{km:g}" / f"SCALE-{km:g}"
+            if not (args.keep and (folder / "survey.toml").exists()):
+                folder = synth_survey(tmp / f"in{km:g}", km=km, seed=42,
+                                      survey_id=f"SCALE-{km:g}", overwrite=True)
+            for old in (tmp / f"work{km:g}", tmp / f"wh{km:g}"):
+                shutil.rmtree(old, ignore_errors=True)
             results[km] = run_steps(folder, tmp / f"work{km:g}", tmp / f"wh{km:g}")
-            shutil.rmtree(tmp / f"in{km:g}")
-            shutil.rmtree(tmp / f"work{km:g}")
+            if not args.keep:
+                shutil.rmtree(tmp / f"in{km:g}")
+                shutil.rmtree(tmp / f"work{km:g}")
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
     print(f"# Scale, {dt.date.today()}, {platform.platform()}, {os.cpu_count()} CPUs\n")
     head = " | ".join(f"{km:g} km wall | {km:g} km peak" for km in args.km)
     print(f"| step | {head} |")

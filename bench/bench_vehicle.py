@@ -199,21 +199,26 @@ def main() -> None:
     L = speed_km * 1000.0
     long_track = bench_track(L, seed=2)
     print(f"## Speed: {speed_km:g} km of track (both rails, 8 wheels), 0.25 m output\n")
-    print("| speed (m/s) | chunks | step (ms) | integrated km | CPU (s) | km of track / s |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print("The production setting is `lowpass_hz=25` (loads low-passed at every step before they "
+          "are sampled); the raw column is the integration alone.\n")
+    print("| speed (m/s) | chunks | step (ms) | integrated km | CPU raw (s) | CPU 25 Hz (s) | "
+          "km of track / s, 25 Hz |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     per_core, runs = {}, {}
-    for vv in (17.0, 25.0, 30.0):
-        wall, res = best_of(lambda vv=vv: simulate(P, long_track, vv, 0.0, L), 3)
+    for vv in (17.0, 20.0, 25.0, 30.0):
+        raw_s, res = best_of(lambda vv=vv: simulate(P, long_track, vv, 0.0, L), 3)
+        wall, _ = best_of(lambda vv=vv: simulate(P, long_track, vv, 0.0, L, lowpass_hz=25.0), 3)
         i = res["info"]
         per_core[vv], runs[vv] = speed_km / wall, res
         print(
             f"| {vv:g} | {i['chunks']} | {i['step_s'] * 1e3:.2f} | {i['km_integrated']:.1f} | "
-            f"{wall:.2f} | {per_core[vv]:.0f} |"
+            f"{raw_s:.2f} | {wall:.2f} | {per_core[vv]:.0f} |"
         )
     wall2, _ = best_of(
-        lambda: simulate(P, long_track, v, 0.0, L, n_threads=2, batch_size=2), 2, time.perf_counter
+        lambda: simulate(P, long_track, v, 0.0, L, n_threads=2, batch_size=2, lowpass_hz=25.0),
+        2, time.perf_counter,
     )
-    print(f"| {v:g}, 2 threads (wall time) | | | | {wall2:.2f} | {speed_km / wall2:.0f} |\n")
+    print(f"| {v:g}, 2 threads (wall time) | | | | | {wall2:.2f} | {speed_km / wall2:.0f} |\n")
     one = simulate(P, long_track, v, 0.0, L, chunk_m=np.inf)
     seam_raw, seam_filt = errors_N(runs[v]["Q_N"], one["Q_N"], 0.25, v)
     print(
@@ -244,8 +249,9 @@ def main() -> None:
         f"{raw_f:.0f} / {filt_f:.0f} |"
     )
     print(
-        f"\nSpeed ratio: {t_user / t_fast:.0f}x on the same chunk. "
-        f"Per core at 25 m/s: {per_core[25.0]:.0f} km/s of track (goal 100)."
+        f"\nSpeed ratio: {t_user / t_fast:.0f}x on the same chunk. Per core with the 25 Hz "
+        f"low-pass: {per_core[17.0]:.0f} km/s of track at 17 m/s, {per_core[25.0]:.0f} at 25 m/s "
+        f"(goal 100)."
     )
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow.parquet as pq
 
 from pipeline.survey import M_PER_MI
 from pipeline.vehicle.integrate import LOWPASS_HZ, plan_chunks, run_batch
@@ -176,19 +177,22 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, bat
     with open(track_path / "plan.pkl", "rb") as fh:
         p = pickle.load(fh)
     results = run_batch(params, track, speed, p, batch, laws=laws)
-    frames = []
-    for c in batch:
-        r = results[c]
-        sl = slice(p.i_keep[c], p.i_end[c] + 1)
-        x = p.x_m[sl]
-        v = np.interp(x, speed[0], speed[1])
-        frames.append(wheel_load_rows(x, r.Q_N, v, params, layout, case=case, ids=ids))
-    df = pl.concat(frames)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(".tmp")
-    df.write_parquet(tmp, compression="zstd")
+    rows = 0
+    # One row group per chunk, written as it is made: the long rows of a whole batch (100 km:
+    # 3 M rows with their id strings) never sit in memory at once.
+    with pq.ParquetWriter(tmp, wh.WHEEL_LOADS.arrow_schema(), compression="zstd") as writer:
+        for c in batch:
+            r = results.pop(c)
+            sl = slice(p.i_keep[c], p.i_end[c] + 1)
+            x = p.x_m[sl]
+            v = np.interp(x, speed[0], speed[1])
+            df = wheel_load_rows(x, r.Q_N, v, params, layout, case=case, ids=ids)
+            writer.write_table(df.to_arrow().cast(writer.schema))
+            rows += df.height
     tmp.replace(out_path)  # a part exists only when whole (the flow's cache trusts it)
-    return df.height
+    return rows
 
 
 def write_meta(path: Path, meta: dict) -> None:

@@ -74,11 +74,12 @@ N_Y = 2 * N_DOF  # kernel state: [q, q'] (x is the independent variable)
 # law (a curve table C) has its own branch: table row j, row weight w, cells per metre of |y|.
 N_INP = 10
 I_KE, I_R, I_RDOT, I_CT, I_GAP, I_BKE, I_K3, I_TJ, I_TW, I_TG = range(N_INP)
-DT_MAX_S = 1.7e-3  # accuracy cap on the time step (docs/vehicle.md: error vs step)
-STABILITY = 0.8  # fraction of the RK4 stability limit used
+DT_MAX_S = 1.8e-3  # accuracy cap on the time step (docs/vehicle.md: error vs step)
+STABILITY = 0.9  # fraction of the RK4 stability limit used
 N_REFINE = 4  # sub-steps of a step whose error estimate is too large
 N_REFINE_CONTACT = 16  # sub-steps of a step in which a wheel loses or regains contact
 STEP_TOL_N = 20.0  # local error tolerance of a step, as a force (N); see error_weights
+LP_PAD = 15  # odd-extension length of the low-pass, as scipy's sosfiltfilt for two sections
 
 
 # ---------------------------------------------------------------------------------------------
@@ -319,8 +320,11 @@ def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F,
-             C, beta, wedge, wtol, nref, Qout, Sout, store):  # fmt: skip
+             C, beta, wedge, wtol, nref, lp, Qout, Sout, store):  # fmt: skip
     """One chunk: RK4 steps of ``h`` from ``y0`` at ``xb``; returns the number of steps refined.
+
+    ``lp`` (``lowpass_coefficients``; empty: off): the wheel loads of every step are kept and
+    low-passed (``_filtfilt``) before they are sampled every ``nsub`` steps (no aliasing).
 
     Each step is checked before it is accepted: its last stage ``k4`` against the derivative at
     the new state ``k5`` (which is the next step's first stage, so the check is free) gives
@@ -340,11 +344,17 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
     i1 = np.zeros((N_INP, 8))
     Qk = np.empty(8)
     refined = 0
+    filt = lp.size > 0
+    nbuf = nsteps + 1 if filt else 1
+    Rq = np.empty((8, nbuf))  # loads of every step, for the low-pass
+    dts = np.empty(nbuf)  # time of each step (s)
     v1 = _speed(xb, vconst, vx0, vidx, vtab)
     _inputs(xb, v1, veh, off, T, x0, idx, ctl, F, C, beta, i1)
     m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1)
     _loads(y, i1, F, C, Qk)
     Qout[:, 0] = Qk
+    if filt:
+        Rq[:, 0] = Qk
     if store:
         Sout[:, 0] = y
     for s in range(nsteps):
@@ -380,20 +390,114 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
             refined += 1
         y, yn = yn, y
         m1 = m5
+        if filt:
+            _loads(y, i1, F, C, Qk)
+            Rq[:, s + 1] = Qk
+            dts[s] = h / vm
         if (s + 1) % nsub == 0:
             j = (s + 1) // nsub
-            _loads(y, i1, F, C, Qk)
-            Qout[:, j] = Qk
+            if not filt:
+                _loads(y, i1, F, C, Qk)
+                Qout[:, j] = Qk
             if store:
                 Sout[:, j] = y
+    if filt and nsteps > 0:
+        _filtfilt(lp, Rq, dts, nsub, Qout)
     return refined
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _filtfilt(lp, R, dts, nsub, Qout):
+    """``scipy.signal.sosfiltfilt`` of the loads ``R`` (8, N) with the kernel's filter ``lp``,
+    sampled every ``nsub``-th into ``Qout``: odd extension by ``LP_PAD`` samples at both ends,
+    forward pass from rest at the first padded value, backward pass from rest at the last.
+    Sample ``i`` to ``i+1`` takes ``dts[i]`` s (the padding repeats the end intervals): at a
+    constant interval this is sosfiltfilt to rounding; at a varying one the coefficients follow
+    the interval, so the cutoff stays 25 Hz in time."""
+    N = R.shape[1]
+    p = min(LP_PAD, N - 1)
+    E = N + 2 * p
+    X = np.empty((E, 8))  # padded series, sample-major: one sample's wheels are adjacent
+    for w in range(8):
+        for e in range(p):
+            X[e, w] = 2.0 * R[w, 0] - R[w, p - e]
+            X[p + N + e, w] = 2.0 * R[w, N - 1] - R[w, N - 2 - e]
+        for i in range(N):
+            X[p + i, w] = R[w, i]
+    dt = np.empty(E)  # dt[e]: interval from padded sample e to e + 1
+    for e in range(E):
+        dt[e] = dts[min(max(e - p, 0), N - 2)]
+    c = np.empty((2, 5))
+    z = np.empty((4, 8))  # delays: section 1 (rows 0, 1), section 2 (rows 2, 3); per wheel
+    _lp_sections(lp, dt[0], c)
+    _lp_rest(c, X, 0, z)
+    _lp_pass(lp, X, dt, 1, E, 1, c, z)  # forward; sample 0 only set the state at rest
+    _lp_sections(lp, dt[E - 2], c)
+    _lp_rest(c, X, E - 1, z)
+    _lp_pass(lp, X, dt, E - 2, -1, -1, c, z)  # backward, from rest at the last forward output
+    for i in range(0, N, nsub):
+        for w in range(8):
+            Qout[w, i // nsub] = X[p + i, w]
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _lp_pass(lp, X, dt, e0, e1, step, c, z):
+    """Samples ``e0, e0+step, ..`` (to ``e1`` excluded) of ``X`` (E, 8) through both sections
+    (transposed direct form II), in place; sample e's interval is ``dt[e-1]`` going forward,
+    ``dt[e]`` going back. Coefficients are recomputed only when the interval changes."""
+    last = -1.0
+    for e in range(e0, e1, step):
+        d = dt[e - 1] if step > 0 else dt[e]
+        if d != last:
+            _lp_sections(lp, d, c)
+            last = d
+        b0, b1, b2, a1, a2 = c[0, 0], c[0, 1], c[0, 2], c[0, 3], c[0, 4]
+        B0, B1, B2, A1, A2 = c[1, 0], c[1, 1], c[1, 2], c[1, 3], c[1, 4]
+        for w in range(8):  # the wheels are independent: this loop vectorises
+            x = X[e, w]
+            y1 = b0 * x + z[0, w]
+            z[0, w] = b1 * x - a1 * y1 + z[1, w]
+            z[1, w] = b2 * x - a2 * y1
+            y2 = B0 * y1 + z[2, w]
+            z[2, w] = B1 * y1 - A1 * y2 + z[3, w]
+            z[3, w] = B2 * y1 - A2 * y2
+            X[e, w] = y2
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _lp_sections(lp, dt, out):
+    """Biquad coefficients ``out`` (2, 5: b0, b1, b2, a1, a2) of the two Butterworth sections
+    for a sample interval ``dt`` (s): bilinear transform prewarped at the design frequency
+    ``lp[0]`` (Hz), section quality factors ``lp[1:]``. The same design as ``_lowpass_sos``."""
+    K = math.tan(math.pi * lp[0] * dt)
+    for k in range(2):
+        q = lp[1 + k]
+        norm = 1.0 / (1.0 + K / q + K * K)
+        b0 = K * K * norm
+        out[k, 0] = b0
+        out[k, 1] = 2.0 * b0
+        out[k, 2] = b0
+        out[k, 3] = 2.0 * (K * K - 1.0) * norm
+        out[k, 4] = (1.0 - K / q + K * K) * norm
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _lp_rest(c, X, e, z):
+    """Delays ``z`` (4, 8) at rest with input ``X[e]`` (8 wheels): output equals input (each
+    section has unit gain at 0 Hz)."""
+    for k in range(2):
+        for w in range(8):
+            u = X[e, w]
+            z[2 * k + 1, w] = (c[k, 2] - c[k, 4]) * u
+            z[2 * k, w] = (c[k, 1] - c[k, 3]) * u + z[2 * k + 1, w]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def run_chunks(y0, x_begin, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl,
-               F, C, beta, wedge, wtol, nref, store):  # fmt: skip
+               F, C, beta, wedge, wtol, nref, lp, store):  # fmt: skip
     """Integrate a batch of B chunks; chunk b starts at ``x_begin[b]`` from state ``y0[b]`` (38,)
-    and takes ``nsteps[b]`` RK4 steps of ``h[b]`` m, recording every ``nsub[b]``-th.
+    and takes ``nsteps[b]`` RK4 steps of ``h[b]`` m, recording every ``nsub[b]``-th (loads
+    low-passed at every step first when ``lp`` is not empty, see ``_run_one``).
 
     The other arguments are ``Kernel.args()``. Returns wheel loads Q (B, 8, n_max) in N,
     states (B, 38, n_max) when ``store`` (else (B, 38, 1)), entries past a chunk's own length
@@ -409,7 +513,7 @@ def run_chunks(y0, x_begin, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, 
     for b in range(B):
         refined[b] = _run_one(y0[b], x_begin[b], h[b], nsteps[b], nsub[b], veh, off, T, x0,
                               idx, vconst, vx0, vidx, vtab, ctl, F, C, beta, wedge, wtol, nref,
-                              Q[b], S[b], store)  # fmt: skip
+                              lp, Q[b], S[b], store)  # fmt: skip
     return Q, S, refined
 
 
@@ -673,29 +777,22 @@ def run_batch(
     k = Kernel(params, track, speed_mps, laws, float(xb.min()), float(x[plan.i_end[sel]].max()))
     y0 = np.stack([k.model.static_state(float(xi))[:N_Y] for xi in xb])
     wtol = error_weights(params, max_tangent_stiffness(track, laws, params)) / plan.step_tol_N
-    lp = plan.lowpass_hz is not None
     Q, S, refined = run_chunks(
         y0,
         xb,
         plan.h_m[sel],
         plan.nsteps[sel],
-        np.ones(sel.size, dtype=np.int64) if lp else plan.nsub[sel],
+        plan.nsub[sel],
         *k.args(),
         wtol,
         np.array([N_REFINE, N_REFINE_CONTACT]),
+        lowpass_coefficients(plan.lowpass_hz),
         store_states,
     )
     out = {}
     for j, c in enumerate(sel):
         a, b = plan.i_keep[c] - plan.i_begin[c], plan.i_end[c] - plan.i_begin[c] + 1
-        Qc, Sc = Q[j], S[j]
-        if lp:
-            m, step = int(plan.nsteps[c]) + 1, int(plan.nsub[c])
-            xf = xb[j] + plan.h_m[c] * np.arange(m)
-            Qc = lowpass_25hz_distance(Qc[:, :m], plan.h_m[c], k.model.speed_at(xf),
-                                       plan.lowpass_hz)[:, ::step]  # fmt: skip
-            Sc = Sc[:, :m:step] if store_states else Sc
-        out[int(c)] = ChunkResult(Qc[:, a:b], Sc[:, a:b] if store_states else None,
+        out[int(c)] = ChunkResult(Q[j][:, a:b], S[j][:, a:b] if store_states else None,
                                   int(refined[j]))  # fmt: skip
     return out
 
@@ -797,11 +894,25 @@ LOWPASS_ORDER = 4
 LOWPASS_TAIL_S = 0.25  # a chunk runs this long past its kept end when filtered in the kernel
 
 
+def _design_hz(cutoff_hz: float) -> float:
+    # Forward-backward squares the magnitude: design so |H|^2 = 1/sqrt(2) (-3 dB) at the cutoff.
+    return cutoff_hz / (np.sqrt(2.0) - 1.0) ** (1.0 / (2 * LOWPASS_ORDER))
+
+
+def lowpass_coefficients(cutoff_hz: float | None) -> np.ndarray:
+    """The kernel's form of the low-pass: ``[design frequency (Hz), q_1, q_2]`` of the two
+    sections of the 4-pole Butterworth (pole pairs at pi/8 and 3 pi/8 from the real axis);
+    empty for None (no filter)."""
+    if cutoff_hz is None:
+        return np.empty(0)
+    q = [1.0 / (2.0 * math.cos(a)) for a in (math.pi / 8, 3 * math.pi / 8)]
+    return np.array([_design_hz(cutoff_hz), *q])
+
+
 def _lowpass_sos(fs_hz: float, cutoff_hz: float = LOWPASS_HZ):
     from scipy.signal import butter
 
-    # Forward-backward squares the magnitude: design so |H|^2 = 1/sqrt(2) (-3 dB) at the cutoff.
-    design = cutoff_hz / (np.sqrt(2.0) - 1.0) ** (1.0 / (2 * LOWPASS_ORDER))
+    design = _design_hz(cutoff_hz)
     if design >= 0.5 * fs_hz:
         raise ValueError(f"sampling at {fs_hz:.1f} Hz is too slow for a {cutoff_hz} Hz low-pass")
     return butter(LOWPASS_ORDER, design, btype="low", fs=fs_hz, output="sos")
