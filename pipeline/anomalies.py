@@ -310,8 +310,16 @@ def _stretches(samples: pl.DataFrame, run_keys: list[str], *, merge_gap_m: float
         threshold=pl.col("threshold").get(worst),
         badness=pl.col("badness").max(),
     ).filter(pl.col("s_hi_m") - pl.col("s_lo_m") >= min_length_m)
+    return _merge_runs(runs, merge_gap_m)
+
+
+def _merge_runs(runs: pl.DataFrame, merge_gap_m: float) -> pl.DataFrame:
+    """Runs (``survey_id, line_id, rail, s_lo_m, s_hi_m, value, threshold, badness``) of
+    every rail and wheel that overlap or lie closer than ``merge_gap_m`` (m) merged into
+    stretches; each keeps its worst run's ``value``, ``threshold`` and ``badness``."""
     if runs.height == 0:
         return pl.DataFrame()
+    worst = pl.col("badness").arg_max()
     # merge across rails and wheels: a new group starts past the running end plus the gap
     runs = runs.sort([*_KEYS, "s_lo_m"]).with_columns(
         grp=(pl.col("s_lo_m") > pl.col("s_hi_m").cum_max().shift(1).over(_KEYS) + merge_gap_m)
@@ -373,8 +381,8 @@ def _finish(st: pl.DataFrame, kind: str, unit: str, medium: float, high: float,
 # ------------------------------------------------------------------------------ stiffness
 
 
-def _is_binned(df: pl.DataFrame) -> bool:
-    return "milepost_start" in df.columns and "quality" not in df.columns
+def _is_binned(columns: list[str]) -> bool:
+    return "milepost_start" in columns and "quality" not in columns
 
 
 def _bins_from_samples(stiffness: pl.DataFrame) -> pl.DataFrame:
@@ -473,10 +481,12 @@ def _transitions(stiffness: pl.DataFrame, th: Thresholds) -> pl.DataFrame:
     return _stretches(samples, ["rail"], merge_gap_m=c.merge_gap.value)
 
 
-def stiffness_anomalies(stiffness: pl.DataFrame, features: pl.DataFrame | None,
-                        thresholds: Thresholds, *, model_run_id: str,
-                        binned: pl.DataFrame | None = None) -> pl.DataFrame:
-    """``soft_track`` and ``stiffness_transition`` rows (schemas.warehouse.ANOMALIES).
+def stiffness_anomalies_polars(stiffness: pl.DataFrame, features: pl.DataFrame | None,
+                               thresholds: Thresholds, *, model_run_id: str,
+                               binned: pl.DataFrame | None = None) -> pl.DataFrame:
+    """``soft_track`` and ``stiffness_transition`` rows (schemas.warehouse.ANOMALIES), the
+    first route: the whole frame sorted and windowed in polars (``stiffness_anomalies`` gives
+    the same rows streamed; kept as its reference and the benchmark's naive side).
 
     ``stiffness``: the per-sample STIFFNESS frame (``survey_id, line_id, rail, milepost,
     u_MPa, KE_kN_per_mm, quality``), or a STIFFNESS_10M frame. ``binned``: the STIFFNESS_10M
@@ -487,18 +497,28 @@ def stiffness_anomalies(stiffness: pl.DataFrame, features: pl.DataFrame | None,
     """
     if stiffness.height == 0:
         return _empty()
-    if _is_binned(stiffness):
+    if _is_binned(stiffness.columns):
         bins = _complete_bins(stiffness)
-        per_sample = bins.join(stiffness.with_columns(
-            bin=(pl.col("milepost_start") * M_PER_MI / BIN_M).round().cast(pl.Int64)
-        ).select(*_KEYS, "rail", "bin", "KE_kN_per_mm", "yr_mm"),
-            on=[*_KEYS, "rail", "bin"], how="left").with_columns(
-            milepost=pl.col("s_m") / M_PER_MI)
+        per_sample = _bins_as_samples(stiffness, bins)
     else:
         bins = _complete_bins(binned if binned is not None else _bins_from_samples(stiffness))
         per_sample = stiffness.filter(pl.col("quality") != "dropout")
     soft = _soft_track(bins, thresholds)
     trans = _transitions(per_sample, thresholds)
+    return _stiffness_rows(soft, trans, features, thresholds, model_run_id)
+
+
+def _bins_as_samples(binned: pl.DataFrame, bins: pl.DataFrame) -> pl.DataFrame:
+    """STIFFNESS_10M bins as the samples of the transition detector (bins either side)."""
+    return bins.join(binned.with_columns(
+        bin=(pl.col("milepost_start") * M_PER_MI / BIN_M).round().cast(pl.Int64)
+    ).select(*_KEYS, "rail", "bin", "KE_kN_per_mm", "yr_mm"),
+        on=[*_KEYS, "rail", "bin"], how="left").with_columns(
+        milepost=pl.col("s_m") / M_PER_MI)
+
+
+def _stiffness_rows(soft: pl.DataFrame, trans: pl.DataFrame, features: pl.DataFrame | None,
+                    thresholds: Thresholds, model_run_id: str) -> pl.DataFrame:
     st, tr = thresholds.soft_track, thresholds.stiffness_transition
     return pl.concat([
         _finish(soft, "soft_track", "MPa", -st.medium.value, -st.high.value, features,
@@ -547,9 +567,11 @@ def _hidden(measured: pl.DataFrame, constant: pl.DataFrame, th: Thresholds) -> p
     return _stretches(samples, _SERIES, merge_gap_m=c.merge_gap.value)
 
 
-def load_anomalies(wheel_loads: pl.DataFrame, features: pl.DataFrame | None,
-                   thresholds: Thresholds, *, model_run_id: str) -> pl.DataFrame:
-    """``high_dynamic_load``, ``wheel_unloading`` and ``hidden_by_standard_analysis`` rows.
+def load_anomalies_polars(wheel_loads: pl.DataFrame, features: pl.DataFrame | None,
+                          thresholds: Thresholds, *, model_run_id: str) -> pl.DataFrame:
+    """``high_dynamic_load``, ``wheel_unloading`` and ``hidden_by_standard_analysis`` rows,
+    the first route: polars sorts, ``join_asof`` and rolling maxima over the whole frame
+    (``load_anomalies`` gives the same rows with numpy per wheel; kept as its reference).
 
     ``wheel_loads``: a WHEEL_LOADS-shaped frame (``survey_id, line_id, vehicle, wheel, rail,
     milepost, Q_kN, Q_static_kN, stiffness_case``). High load and unloading are judged on the
@@ -571,20 +593,29 @@ def load_anomalies(wheel_loads: pl.DataFrame, features: pl.DataFrame | None,
         *cols, flag=pl.col("Q_kN") <= u.ratio_max.value * pl.col("Q_static_kN"),
         badness=-pl.col("Q_kN") / pl.col("Q_static_kN"), value="Q_kN",
         threshold=u.ratio_max.value * pl.col("Q_static_kN"))
+    hidden = _hidden(measured, constant, thresholds) \
+        if measured.height and constant.height else None
+    return _load_rows(_stretches(high, _SERIES, merge_gap_m=d.merge_gap.value),
+                      _stretches(unload, _SERIES, merge_gap_m=u.merge_gap.value,
+                                 min_length_m=u.min_length.value),
+                      hidden, features, thresholds, model_run_id)
+
+
+def _load_rows(high: pl.DataFrame, unload: pl.DataFrame, hidden: pl.DataFrame | None,
+               features: pl.DataFrame | None, thresholds: Thresholds,
+               model_run_id: str) -> pl.DataFrame:
+    """The three load kinds' stretches to ANOMALIES rows (no hidden rows without both runs)."""
+    d, u = thresholds.high_dynamic_load, thresholds.wheel_unloading
     h = thresholds.hidden_by_standard_analysis
     parts = [
-        _finish(_stretches(high, _SERIES, merge_gap_m=d.merge_gap.value),
-                "high_dynamic_load", "kN", d.medium.value, d.high.value, features, thresholds,
-                model_run_id),
-        _finish(_stretches(unload, _SERIES, merge_gap_m=u.merge_gap.value,
-                           min_length_m=u.min_length.value),
-                "wheel_unloading", "kN", -u.medium.value, -u.high.value, features, thresholds,
-                model_run_id),
+        _finish(high, "high_dynamic_load", "kN", d.medium.value, d.high.value, features,
+                thresholds, model_run_id),
+        _finish(unload, "wheel_unloading", "kN", -u.medium.value, -u.high.value, features,
+                thresholds, model_run_id),
     ]
-    if measured.height and constant.height:
-        parts.append(_finish(_hidden(measured, constant, thresholds),
-                             "hidden_by_standard_analysis", "kN", h.medium.value, h.high.value,
-                             features, thresholds, model_run_id))
+    if hidden is not None:
+        parts.append(_finish(hidden, "hidden_by_standard_analysis", "kN", h.medium.value,
+                             h.high.value, features, thresholds, model_run_id))
     return pl.concat(parts).sort("survey_id", "milepost_start")
 
 

@@ -148,6 +148,25 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from pipeline.report import STEPS, ReportOptions, build_report, write_report
+
+    out = args.output or Path(f"report-{args.survey_id}.html")
+    options = ReportOptions(n_worst=args.worst, seed_figures=not args.no_seed_figures,
+                            dpi=args.dpi)
+    with tqdm(total=len(STEPS), desc="report", unit="section", disable=args.quiet) as bar:
+        def progress(name: str) -> None:
+            bar.set_postfix_str(name)
+            bar.update(1)
+
+        text = build_report(args.warehouse, args.survey_id, options=options, progress=progress)
+    path = write_report(text, out)
+    _say(f"wrote {path} ({len(text) / 1e6:.1f} MB, self-contained: open it in any browser)")
+    return 0
+
+
 def cmd_sql(args: argparse.Namespace) -> int:
     import duckdb
 
@@ -220,6 +239,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     _warehouse_arg(p)
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("report", help="a self-contained HTML report of one published survey")
+    p.add_argument("survey_id")
+    _warehouse_arg(p)
+    p.add_argument("-o", "--output", type=Path, default=None,
+                   help="HTML file to write (default report-SURVEY_ID.html)")
+    p.add_argument("--worst", type=int, default=3,
+                   help="anomalies that get a wheel-load figure (default 3)")
+    p.add_argument("--no-seed-figures", action="store_true",
+                   help="skip the seed paper's figures (they ride the hopper: a few seconds)")
+    p.add_argument("--dpi", type=int, default=110, help="figure resolution (default 110)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("sql", help="ad hoc read-only SQL on the warehouse")
     p.add_argument("query")

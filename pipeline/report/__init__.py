@@ -1,5 +1,9 @@
-"""Report material: the seed paper's figures from a survey's tables (matplotlib, no Prefect)."""
+"""Report material (matplotlib, no Prefect): the seed paper's figures from a survey's tables
+(``figures``) and the per-survey HTML page of ``trackstiff report`` (``build``: steps reading
+the warehouse; ``sections``: pure section builders; ``html``: page building blocks). See
+docs/report.md."""
 
+from pipeline.report.build import STEPS, ReportOptions, build_report, write_report
 from pipeline.report.figures import (
     CASE_STYLE,
     SPEED_50MPH_MPS,
@@ -20,6 +24,10 @@ from pipeline.report.figures import (
 )
 
 __all__ = [
+    "STEPS",
+    "ReportOptions",
+    "build_report",
+    "write_report",
     "CASE_STYLE",
     "SPEED_50MPH_MPS",
     "CubicContact",

@@ -1,24 +1,28 @@
 """Wheel loads for the truth: the vehicle model ridden over the fine-grid truth track, directly.
 
-The equations are physics.md section 2 (``pipeline.vehicle.model``). The car starts at rest in
-static equilibrium (``model.static_state``) and is integrated by scipy's DOP853 (the stepper of
-``solve_ivp(method="DOP853")``, adaptive, tight tolerances); the wheel loads at the outputs
-come from ``model.wheel_loads`` (numpy). Only the right-hand side is compiled here:
-:func:`_deriv`, a scalar numba transcription of ``model.rhs`` (baseline force laws).
-``pipeline.vehicle.integrate`` (the fast integrator and its kernels, the code under test) is
-never imported, so no equation is shared with it; tests/test_synth.py checks :func:`_deriv`
-against ``model.rhs``.
+The equations are physics.md section 2 (``pipeline.vehicle.model``) with the simulation side
+of section 3's effects (:class:`RideLaws`: the void and cubic wheel spring laws, stiffness-
+dependent track damping, friction wedges), written here from the spec. The car starts at
+rest in static equilibrium (:func:`static_state`) and is integrated by scipy's DOP853 (the
+stepper of ``solve_ivp(method="DOP853")``, adaptive, tight tolerances). Only the right-hand
+side and the wheel loads are compiled here: :func:`_deriv` and :func:`_loads`, scalar numba
+transcriptions of ``model.rhs`` / ``model.wheel_loads``. ``pipeline.vehicle.integrate`` (the
+fast integrator and its kernels, the code under test), ``pipeline.vehicle.laws`` and
+``pipeline.effects`` are never imported, so no equation is shared with them;
+tests/test_synth.py checks :func:`_deriv` against ``model.rhs``. The cubic law's curve comes
+from direct finite-difference beam solves (:class:`CubicCurve`), not from the pipeline's
+tables.
 
-**Breakpoints.** The track input is piecewise polynomial on its 0.25 m grid (``KE`` linear,
-the level a C1 Catmull-Rom), so every time a wheel crosses a node the forcing has a kink;
-with four wheel phases that is a kink every 1-7 ms. A high-order step across a kink is
-rejected and shrunk, so :func:`ride` steps *to* every kink instead (and to every node of the
-speed table): the stepper's end time is moved from kink to kink, keeping its step size and
-last derivative (the state and its derivative are continuous there). That is 2.6x fewer
-evaluations than a plain ``solve_ivp`` at the same tolerance and 10-100x more accurate;
-outputs between steps come from DOP853's 7th-order dense output. One continuous integration
-per run (no windows, so no seams); outputs are converted to loads in blocks, so memory is
-the outputs' only. docs/synth.md "Wheel loads" has the figures.
+**Breakpoints.** The track input is piecewise polynomial on its 0.25 m grid (``KE`` and the
+law fields linear, the level a C1 Catmull-Rom), so every time a wheel crosses a node the
+forcing has a kink; with four wheel phases that is a kink every 1-7 ms. A high-order step
+across a kink is rejected and shrunk, so :func:`ride` steps *to* every kink instead (and to
+every node of the speed table): the stepper's end time is moved from kink to kink, keeping
+its step size and last derivative (the state and its derivative are continuous there). That
+is 2.6x fewer evaluations than a plain ``solve_ivp`` at the same tolerance and 10-100x more
+accurate; outputs between steps come from DOP853's 7th-order dense output. One continuous
+integration per run (no windows, so no seams); outputs are converted to loads in blocks, so
+memory is the outputs' only. docs/synth.md "Wheel loads" has the figures.
 
 Positions: ``s_m`` as in the rest of the package (increasing milepost). The car's own
 coordinate is its travel ``X = sign * (s - s_ref)``; rails keep their names (row 0 = the
@@ -28,6 +32,9 @@ mirrored car is the same problem.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,13 +47,16 @@ from pipeline.synth.deflection import winkler_KE_kN_per_mm
 from pipeline.vehicle.model import (
     N_DOF,
     X_POS,
+    Z_W0,
     Model,
     Track,
+    mass_vector,
     smooth_stiffness,
+    stiffness_damping,
     vehicle_vector,
     wheel_offsets_m,
 )
-from pipeline.vehicle.params import VehicleParams
+from pipeline.vehicle.params import G_MPS2, VehicleParams
 
 RTOL = 1e-8  # DOP853 relative tolerance
 ATOL_M = 1e-10  # absolute, displacements (m; rad): 0.03 N under a 300 kN/mm contact
@@ -62,55 +72,74 @@ BLOCK = 20000  # outputs converted to loads at a time
 
 # packed scalars of _deriv: vehicle_vector (15), wheel offsets (8), track grid, speed grid
 P_OFF, P_X0, P_IDX, P_VX0, P_VIDX = 15, 23, 24, 25, 26
+# packed force laws (RideLaws.packed): contact law id, void alpha, 1/y_c (1/m), c_t0 (N s/m),
+# c_t exponent n, 1/KE_0 (m/N), wedge mu_w, 1/v0 (s/m), curve table grid: A0, 1/dA, 1/dzeta,
+# dzeta
+(L_ID, L_ALPHA, L_INV_YC, L_CT0, L_NCT, L_INV_KE0, L_MU, L_INV_V0, L_A0, L_INV_DA, L_INV_DZ,
+ L_DZ) = range(12)
+N_LAW = 12
+LAW_IDS = {"linear": 0, "void": 1, "cubic": 2}
 
 
 @numba.njit(cache=True)
-def _deriv(y, par, tab, vtab):  # pragma: no cover - compiled
-    """d/dt of ``[q (19), q' (19), x]`` for the baseline laws (physics.md section 2).
+def _row_value(ctab, r, zeta, dz, nk):  # pragma: no cover - compiled
+    """Row ``r`` of the curve table at ``zeta``: its cubic spline, linear past the last node."""
+    kz = int(zeta / dz)
+    if kz >= nk:
+        return ctab[r, 4 * nk] + ctab[r, 4 * nk + 1] * (zeta - nk * dz)
+    d = zeta - kz * dz
+    c = 4 * kz
+    return ((ctab[r, c] * d + ctab[r, c + 1]) * d + ctab[r, c + 2]) * d + ctab[r, c + 3]
 
-    ``par``: ``model.vehicle_vector`` (SI), the wheel offsets behind axle 1 (m), then the
-    track grid ``x0``, ``1/dx`` and the speed grid ``x0``, ``1/dx``. ``tab`` (6, n): ``KE``
-    left, right (N/m, linear), rail level ``r`` left, right (m, down) and their Catmull-Rom
-    node slopes (per grid step). ``vtab``: speed (m/s), linear. Ends are held.
-    """
-    m_c, J_th, J_ph, l_c, b_s, m_f, J_f, a, m_w = par[0], par[1], par[2], par[3], par[4], \
-        par[5], par[6], par[7], par[8]
-    k_s, c_s, k_p, c_p, c_t, g = par[9], par[10], par[11], par[12], par[13], par[14]
+
+@numba.njit(cache=True)
+def _ln_multiplier(A, zeta, law, ctab):  # pragma: no cover - compiled
+    """``ln m`` of the cubic wheel curve at ``A = beta a`` and ``zeta = asinh(|y| / y_c)``:
+    the rows' splines in zeta, Catmull-Rom across rows (C1 in both)."""
+    n_rows = ctab.shape[0]
+    nk = (ctab.shape[1] - 2) // 4
+    dz = law[L_DZ]
+    p = (A - law[L_A0]) * law[L_INV_DA]
+    j = min(max(int(np.floor(p)), 1), n_rows - 3)
+    t = p - j
+    v0 = _row_value(ctab, j - 1, zeta, dz, nk)
+    v1 = _row_value(ctab, j, zeta, dz, nk)
+    v2 = _row_value(ctab, j + 1, zeta, dz, nk)
+    v3 = _row_value(ctab, j + 2, zeta, dz, nk)
+    return 0.5 * (2.0 * v1 + (v2 - v0) * t + (2.0 * v0 - 5.0 * v1 + 4.0 * v2 - v3) * t * t
+                  + (3.0 * (v1 - v2) + v3 - v0) * t * t * t)
+
+
+@numba.njit(cache=True)
+def _spring(y, ke, fv, law, ctab):  # pragma: no cover - compiled
+    """Spring part ``S`` (N) of the wheel/rail law at deflection ``y`` (m, down) on stiffness
+    ``ke`` (N/m) with the law's field value ``fv`` (void: gap g in m; cubic: A = beta a)."""
+    lid = law[L_ID]
+    if lid == 1.0 and fv > 0.0:  # void: alpha KE y up to the gap, alpha KE g + KE (y - g)
+        if y < fv:
+            return law[L_ALPHA] * ke * y
+        return law[L_ALPHA] * ke * fv + ke * (y - fv)
+    if lid == 2.0:  # cubic: KE y m(|y| / y_c; A), the two-wheel curve of the local modulus
+        zeta = np.arcsinh(abs(y) * law[L_INV_YC])
+        return ke * y * np.exp(_ln_multiplier(fv, zeta, law, ctab))
+    return ke * y
+
+
+@numba.njit(cache=True)
+def _contact(y, par, tab, vtab, law, fld, ctab, Q):  # pragma: no cover - compiled
+    """Wheel loads ``Q`` (8,) in N of the state ``y = [q, q', x]``:
+    ``Q = max(0, S(z_w - r) + c_t(KE) (z_w' - r' v))``."""
     x0, idx, vx0, vidx = par[P_X0], par[P_IDX], par[P_VX0], par[P_VIDX]
     x = y[38]
     nv = vtab.size
     uv = min(max((x - vx0) * vidx, 0.0), nv - 1.0)
     iv = min(int(uv), nv - 2)
     v = vtab[iv] + (vtab[iv + 1] - vtab[iv]) * (uv - iv)
-    out = np.empty(39)
-    for i in range(19):
-        out[i] = y[19 + i]
-    # secondary: side frames 1L, 1R, 2L, 2R at xi = +l_c, +l_c, -l_c, -l_c; eta = -b_s, +b_s
-    Fs = np.empty(4)
-    sF = 0.0
-    sM = 0.0
-    sR = 0.0
-    for j in range(4):
-        xi = l_c if j < 2 else -l_c
-        eta = -b_s if j % 2 == 0 else b_s
-        dz = y[0] + xi * y[1] + eta * y[2] - y[3 + j]
-        dzd = y[19] + xi * y[20] + eta * y[21] - y[22 + j]
-        Fs[j] = k_s * dz + c_s * dzd
-        sF += Fs[j]
-        sM += xi * Fs[j]
-        sR += eta * Fs[j]
-    out[19] = g - sF / m_c
-    out[20] = -sM / J_th
-    out[21] = -sR / J_ph
     n = tab.shape[1]
-    sumFp = np.zeros(4)
-    momFp = np.zeros(4)
+    lid = law[L_ID]
+    c0, nct, ike0 = law[L_CT0], law[L_NCT], law[L_INV_KE0]
     for k in range(8):
-        f = (k // 4) * 2 + k % 2  # side frame: wheels 1L,1R,2L,2R on 0,1,0,1; 3L.. on 2,3,2,3
         rail = k % 2
-        xa = 0.5 * a if (k // 2) % 2 == 0 else -0.5 * a  # leading axle of each truck +a/2
-        Fp = (k_p * (y[3 + f] + xa * y[7 + f] - y[11 + k])
-              + c_p * (y[22 + f] + xa * y[26 + f] - y[30 + k]))
         u = (x - par[P_OFF + k] - x0) * idx
         uc = min(max(u, 0.0), n - 1.0)
         i = min(int(uc), n - 2)
@@ -126,10 +155,63 @@ def _deriv(y, par, tab, vtab):  # pragma: no cover - compiled
         if u > 0.0 and u < n - 1.0:
             slope = ((6 * t2 - 6 * t) * (p0 - p1) + (3 * t2 - 4 * t + 1) * m0
                      + (3 * t2 - 2 * t) * m1) * idx
-        Q = max(0.0, ke * (y[11 + k] - lev) + c_t * (y[30 + k] - slope * v))
+        fv = 0.0
+        if lid != 0.0:
+            fv = fld[rail, i] * (1.0 - t) + fld[rail, i + 1] * t
+        ct = c0 if nct == 0.0 else c0 * (ke * ike0) ** nct
+        Q[k] = max(0.0, _spring(y[11 + k] - lev, ke, fv, law, ctab)
+                   + ct * (y[30 + k] - slope * v))
+    return v
+
+
+@numba.njit(cache=True)
+def _deriv(y, par, tab, vtab, law, fld, ctab):  # pragma: no cover - compiled
+    """d/dt of ``[q (19), q' (19), x]`` (physics.md sections 2-3).
+
+    ``par``: ``model.vehicle_vector`` (SI), the wheel offsets behind axle 1 (m), then the
+    track grid ``x0``, ``1/dx`` and the speed grid ``x0``, ``1/dx``. ``tab`` (6, n): ``KE``
+    left, right (N/m, linear), rail level ``r`` left, right (m, down) and their Catmull-Rom
+    node slopes (per grid step). ``vtab``: speed (m/s), linear. Ends are held. ``law``,
+    ``fld``, ``ctab``: the force laws (:meth:`RideLaws.packed`).
+    """
+    m_c, J_th, J_ph, l_c, b_s, m_f, J_f, a, m_w = par[0], par[1], par[2], par[3], par[4], \
+        par[5], par[6], par[7], par[8]
+    k_s, c_s, k_p, c_p, g = par[9], par[10], par[11], par[12], par[14]
+    mu, iv0 = law[L_MU], law[L_INV_V0]
+    out = np.empty(39)
+    for i in range(19):
+        out[i] = y[19 + i]
+    # secondary: side frames 1L, 1R, 2L, 2R at xi = +l_c, +l_c, -l_c, -l_c; eta = -b_s, +b_s
+    Fs = np.empty(4)
+    sF = 0.0
+    sM = 0.0
+    sR = 0.0
+    for j in range(4):
+        xi = l_c if j < 2 else -l_c
+        eta = -b_s if j % 2 == 0 else b_s
+        dz = y[0] + xi * y[1] + eta * y[2] - y[3 + j]
+        dzd = y[19] + xi * y[20] + eta * y[21] - y[22 + j]
+        Fs[j] = k_s * dz + c_s * dzd
+        if mu != 0.0:  # friction wedge: Coulomb friction proportional to the spring force
+            Fs[j] += mu * k_s * dz * np.tanh(dzd * iv0)
+        sF += Fs[j]
+        sM += xi * Fs[j]
+        sR += eta * Fs[j]
+    out[19] = g - sF / m_c
+    out[20] = -sM / J_th
+    out[21] = -sR / J_ph
+    Q = np.empty(8)
+    v = _contact(y, par, tab, vtab, law, fld, ctab, Q)
+    sumFp = np.zeros(4)
+    momFp = np.zeros(4)
+    for k in range(8):
+        f = (k // 4) * 2 + k % 2  # side frame: wheels 1L,1R,2L,2R on 0,1,0,1; 3L.. on 2,3,2,3
+        xa = 0.5 * a if (k // 2) % 2 == 0 else -0.5 * a  # leading axle of each truck +a/2
+        Fp = (k_p * (y[3 + f] + xa * y[7 + f] - y[11 + k])
+              + c_p * (y[22 + f] + xa * y[26 + f] - y[30 + k]))
         sumFp[f] += Fp
         momFp[f] -= xa * Fp
-        out[30 + k] = g + (Fp - Q) / m_w
+        out[30 + k] = g + (Fp - Q[k]) / m_w
     for j in range(4):
         out[22 + j] = g + (Fs[j] - sumFp[j]) / m_f
         out[26 + j] = momFp[j] / J_f
@@ -137,12 +219,46 @@ def _deriv(y, par, tab, vtab):  # pragma: no cover - compiled
     return out
 
 
-def deriv(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray]
-          ) -> Callable[[float, np.ndarray], np.ndarray]:
-    """``f(t, state)`` for scipy: the compiled twin of ``model.rhs`` (baseline laws).
+@numba.njit(cache=True)
+def _loads(states, par, tab, vtab, law, fld, ctab):  # pragma: no cover - compiled
+    """Wheel loads (8, m) in N of the states (39, m)."""
+    m = states.shape[1]
+    Q = np.empty((8, m))
+    q = np.empty(8)
+    y = np.empty(39)
+    for j in range(m):
+        for i in range(39):
+            y[i] = states[i, j]
+        _contact(y, par, tab, vtab, law, fld, ctab, q)
+        for k in range(8):
+            Q[k, j] = q[k]
+    return Q
 
-    ``speed`` ``(x_m, v_mps)`` on a uniform grid, linear between (as ``model.Model`` reads it).
-    """
+
+@numba.njit(cache=True)
+def _static_springs(y, par, tab, vtab, law, fld, ctab, S, dS):  # pragma: no cover - compiled
+    """At rest (velocities of ``y`` zero): the wheels' spring forces ``S`` (N) and their
+    tangents ``dS`` (N/m, central difference over 1 um: Newton's Jacobian only)."""
+    h = 1e-6
+    yp = y.copy()
+    Qa = np.empty(8)
+    Qb = np.empty(8)
+    lw = law.copy()
+    lw[L_CT0] = 0.0  # springs only
+    _contact(y, par, tab, vtab, lw, fld, ctab, S)
+    for k in range(8):
+        yp[11 + k] = y[11 + k] + h
+    _contact(yp, par, tab, vtab, lw, fld, ctab, Qa)
+    for k in range(8):
+        yp[11 + k] = y[11 + k] - h
+    _contact(yp, par, tab, vtab, lw, fld, ctab, Qb)
+    for k in range(8):
+        dS[k] = (Qa[k] - Qb[k]) / (2 * h)
+
+
+def _packed(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray]
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(par, tab, vtab)`` of :func:`_deriv` for a car, a track and a speed table."""
     xs, vs = (np.ascontiguousarray(a, dtype=np.float64) for a in speed)
     step = np.diff(xs)
     if xs.size < 2 or (step <= 0).any() or np.ptp(step) > 1e-9 * step.mean():
@@ -150,11 +266,33 @@ def deriv(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarr
     par = np.concatenate([vehicle_vector(params), wheel_offsets_m(params),
                           [track.x0_m, 1.0 / track.dx_m, xs[0], 1.0 / step.mean()]])
     tab = np.ascontiguousarray(np.vstack([track.KE_N_per_m, track.r_m, track.r_step_m]))
+    return par, tab, vs
+
+
+def deriv(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray],
+          laws: RideLaws | None = None) -> Callable[[float, np.ndarray], np.ndarray]:
+    """``f(t, state)`` for scipy: the compiled twin of ``model.rhs`` (``laws``: the force
+    laws, default the baseline; their fields on ``track``'s grid).
+
+    ``speed`` ``(x_m, v_mps)`` on a uniform grid, linear between (as ``model.Model`` reads it).
+    """
+    laws = BASELINE if laws is None else laws
+    par, tab, vs = _packed(laws.vehicle(params), track, speed)
+    law, fld, ctab = laws.packed(params, track.n)
 
     def f(t: float, state: np.ndarray) -> np.ndarray:
-        return _deriv(state, par, tab, vs)
+        return _deriv(state, par, tab, vs, law, fld, ctab)
 
     return f
+
+
+def wheel_loads_N(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray],
+                  states: np.ndarray, laws: RideLaws | None = None) -> np.ndarray:
+    """Wheel loads (8, m) in N of a state history (39, m), in ``model.WHEEL_NAMES`` order."""
+    laws = BASELINE if laws is None else laws
+    par, tab, vs = _packed(laws.vehicle(params), track, speed)
+    law, fld, ctab = laws.packed(params, track.n)
+    return _loads(np.ascontiguousarray(states, dtype=np.float64), par, tab, vs, law, fld, ctab)
 
 
 # ----------------------------------------------------------------------------- time and track
@@ -209,6 +347,348 @@ def travel_track(track: Track, sign: int, s_ref_m: float) -> Track:
                  track.profile_right_mm[::-1].copy())
 
 
+# ----------------------------------------------------------------------------- force laws
+#
+# The simulation side of the hidden effects (physics.md section 3), written here from the
+# spec: the pipeline's implementations (pipeline.effects, pipeline.vehicle.laws / integrate)
+# are never imported. Fields live on the ride track's grid (linear between nodes, like KE).
+
+KE_REF_N_PER_M = 50e6  # track_damping's KE_0 = 50 kN/mm
+WEDGE_V0_MPS = 0.01  # friction_wedge's tanh velocity scale
+P_CURVE_MAX_N = 800e3  # the cubic curve table covers wheel loads up to 5 x 159 kN
+CURVE_DA = 0.05  # table row spacing in A = beta a (Catmull-Rom across rows)
+CURVE_DZETA = 0.0625  # node spacing in zeta = asinh(y / y_c) (cubic spline along a row)
+CURVE_N = 24  # FD nodes over half a wheelbase, at least (Richardson with 2 x CURVE_N)
+CURVE_H_MAX = 0.03  # FD spacing (dimensionless, 1/beta units) times the cubic's stiffening
+CURVE_TAIL = 9.0  # the FD beam ends this many decay lengths past the wheel
+
+
+def _Yw_lin(A: np.ndarray) -> np.ndarray:
+    """Two-wheel Winkler wheel deflection in units of one wheel's peak: 1 + e^-A (cos + sin)."""
+    return 1.0 + np.exp(-A) * (np.cos(A) + np.sin(A))
+
+
+def ke_lin_N_per_m(A: np.ndarray, EI_Nm2: float, a_m: float) -> np.ndarray:
+    """Two-wheel Winkler stiffness ``P / (w(0) + w(a))`` (N/m) as a function of ``A = beta a``:
+    ``2 u / (beta Yw) = 8 EI A^3 / (a^3 Yw(A))``."""
+    A = np.asarray(A, dtype=np.float64)
+    return 8.0 * EI_Nm2 * A**3 / (a_m**3 * _Yw_lin(A))
+
+
+def A_of_KE(KE_N_per_m: np.ndarray, EI_Nm2: float, a_m: float) -> np.ndarray:
+    """``A = beta a`` of the modulus whose two-wheel Winkler stiffness is ``KE_N_per_m``
+    (bisection in log A, 60 halvings: exact to round-off; KE is increasing in A)."""
+    target = np.log(np.asarray(KE_N_per_m, dtype=np.float64))
+    lo = np.full(target.shape, np.log(0.02))
+    hi = np.full(target.shape, np.log(20.0))
+    for _ in range(60):  # vectorised over all nodes
+        mid = 0.5 * (lo + hi)
+        big = np.log(ke_lin_N_per_m(np.exp(mid), EI_Nm2, a_m)) > target
+        lo, hi = np.where(big, lo, mid), np.where(big, mid, hi)
+    return np.exp(0.5 * (lo + hi))
+
+
+def _curve_row_fd(A: float, eta: np.ndarray, N: int) -> np.ndarray:
+    """Dimensionless two-wheel cubic beam, wheel deflection prescribed: ``s`` per ``eta``.
+
+    ``Y'''' + 4 (Y + Y^3) = 8 s delta(z - A/2)`` (and its mirror at ``-A/2``), ``Y = y / y_c``,
+    ``z = beta x``, ``s = P beta / (2 u1 y_c)``; ``Y(A/2) = eta`` is imposed and ``s`` solved
+    for. Mixed finite differences (``Y`` and ``W = Y''``, 3-point each: the 5-point stencil's
+    scheme without its 1/h^4 conditioning), symmetric about the midpoint between the wheels,
+    ``Y = W = 0`` ``CURVE_TAIL`` decay lengths past the wheel; Newton on ``(Y, W, s)``, all
+    ``eta`` of a row in one block-banded solve.
+    """
+    from scipy.linalg import solve_banded
+
+    k = eta.size
+    h = 0.5 * A / N
+    M = N + int(np.ceil(CURVE_TAIL / h))
+    h2 = h * h
+    n2 = 2 * M
+    Y = np.zeros((k, M))
+    W = np.zeros((k, M))
+    s = np.zeros(k)
+    ab = np.zeros((5, k, n2))  # interleaved [Y_0, W_0, Y_1, ...]; ab[2 + i - j, j] = J[i, j]
+    ab[2] = -2.0
+    ab[0, :, 2:] = 1.0
+    ab[4, :, :-2] = 1.0
+    ab[1, :, 1::2] = -h2  # Y row i: Y_{i-1} - 2 Y_i + Y_{i+1} - h^2 W_i = 0
+    ab[0, :, 2:4] = 2.0  # mirror ghosts Y_-1 = Y_1, W_-1 = W_1
+    ab[0, :, :2] = 0.0
+    ab[4, :, -2:] = 0.0  # blocks (one eta each) uncoupled
+    ab = ab.reshape(5, k * n2)
+    ab3 = ab[3].reshape(k, n2)
+    load = np.zeros((k, n2))
+    load[:, 2 * N + 1] = 8.0 * h  # -d(residual)/ds, at W's row of the wheel
+    done = 0
+    for _ in range(60):
+        Yp = np.concatenate([Y[:, 1:2], Y, np.zeros((k, 1))], axis=1)
+        Wp = np.concatenate([W[:, 1:2], W, np.zeros((k, 1))], axis=1)
+        r = np.empty((k, n2))
+        r[:, 0::2] = Yp[:, :-2] - 2.0 * Yp[:, 1:-1] + Yp[:, 2:] - h2 * W
+        r[:, 1::2] = Wp[:, :-2] - 2.0 * Wp[:, 1:-1] + Wp[:, 2:] + 4.0 * h2 * (Y + Y**3)
+        r[:, 2 * N + 1] -= 8.0 * h * s
+        ab3[:, 0::2] = 4.0 * h2 * (1.0 + 3.0 * Y**2)  # W row i, column Y_i
+        x = solve_banded((2, 2), ab, np.column_stack([-r.ravel(), load.ravel()]),
+                         check_finite=False)
+        x1, x2 = x[:, 0].reshape(k, n2), x[:, 1].reshape(k, n2)
+        ds = (eta - Y[:, N] - x1[:, 2 * N]) / x2[:, 2 * N]  # keeps Y(A/2) = eta
+        d = x1 + ds[:, None] * x2
+        Y += d[:, 0::2]
+        W += d[:, 1::2]
+        s += ds
+        if np.all(np.abs(ds) <= 1e-10 * np.abs(s)):
+            done += 1
+            if done == 2:  # one more past the tolerance: at the round-off floor
+                return s
+    raise RuntimeError(f"cubic wheel curve: Newton did not converge at A = {A:.3f}")
+
+
+@functools.lru_cache(maxsize=512)
+def _curve_row(j: int, n_zeta: int) -> np.ndarray:
+    """Row ``A = j CURVE_DA`` of the curve table: ``ln m`` at ``zeta = k CURVE_DZETA``,
+    k = 0..n_zeta (Richardson extrapolation of two FD resolutions)."""
+    A = j * CURVE_DA
+    zeta = CURVE_DZETA * np.arange(1, n_zeta + 1)
+    eta = np.sinh(zeta)
+    stiff = (1.0 + 3.0 * eta[-1] ** 2) ** 0.25  # the cubic's local stiffening at the top
+    N = max(CURVE_N, int(np.ceil(0.5 * A * stiff / CURVE_H_MAX)))
+    s = (4.0 * _curve_row_fd(A, eta, 2 * N) - _curve_row_fd(A, eta, N)) / 3.0
+    return np.concatenate([[0.0], np.log(s * _Yw_lin(A) / eta)])  # m = s Yw_lin(A) / eta
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside
+class CubicCurve:
+    """The cubic foundation's wheel spring law under the truck's two equal wheel loads.
+
+    On uniform track of modulus ``u1`` the two wheels ``a`` apart, both at ``P``, deflect the
+    rail under each wheel by ``y``; the law ``S(y) = KE y m`` is that ``P``, with ``KE`` the
+    Winkler two-wheel stiffness of ``u1``. In units of ``beta`` and ``y_c`` the problem has
+    two parameters only, so ``m`` is a function of ``A = beta a`` and ``eta = |y| / y_c``:
+    one table for every ``y_c``, rows every ``CURVE_DA`` in ``A``, nodes every
+    ``CURVE_DZETA`` in ``zeta = asinh(eta)``, ``ln m`` tabulated from direct finite-difference
+    solves (:func:`_curve_row_fd`), a cubic spline along each row (``m'(0) = 0``: the law is
+    odd), Catmull-Rom across rows, linear in ``zeta`` past the last node (the curve's power
+    law). ``table``: per row the spline's cells ``(c3, c2, c1, c0)`` then the end value and
+    slope.
+    """
+
+    table: np.ndarray
+    A0: float
+    zeta_max: float
+
+    @property
+    def A_range(self) -> tuple[float, float]:
+        """Rows that a Catmull-Rom lookup can use without clamping."""
+        return self.A0 + CURVE_DA, self.A0 + CURVE_DA * (self.table.shape[0] - 3)
+
+    def multiplier(self, A: np.ndarray, eta: np.ndarray) -> np.ndarray:
+        """``m`` at ``A`` and ``eta = |y| / y_c`` (broadcast; the compiled lookup)."""
+        A, eta = np.broadcast_arrays(np.asarray(A, dtype=np.float64),
+                                     np.asarray(eta, dtype=np.float64))
+        law = np.zeros(N_LAW)
+        law[L_A0], law[L_INV_DA] = self.A0, 1.0 / CURVE_DA
+        law[L_INV_DZ], law[L_DZ] = 1.0 / CURVE_DZETA, CURVE_DZETA
+        return np.exp(_ln_m_many(A.ravel(), np.arcsinh(np.abs(eta.ravel())), law,
+                                 self.table)).reshape(A.shape)
+
+
+@numba.njit(cache=True)
+def _ln_m_many(A, zeta, law, ctab):  # pragma: no cover - compiled
+    out = np.empty(A.size)
+    for i in range(A.size):
+        out[i] = _ln_multiplier(A[i], zeta[i], law, ctab)
+    return out
+
+
+def cubic_curve(A_lo: float, A_hi: float, eta_max: float) -> CubicCurve:
+    """The table over ``A`` in [A_lo, A_hi] and ``eta`` up to ``eta_max`` (rows on the fixed
+    ``CURVE_DA`` lattice, two to spare each side; rows are cached per process). A few
+    seconds for a survey's range."""
+    from scipy.interpolate import CubicSpline
+
+    j0 = int(np.floor(A_lo / CURVE_DA)) - 2
+    j1 = int(np.ceil(A_hi / CURVE_DA)) + 2
+    if j0 < 4:
+        raise ValueError(f"cubic wheel curve: A = {A_lo:.3f} (u1 near 0) is below the table")
+    n_zeta = 8 * int(np.ceil(np.arcsinh(eta_max) / CURVE_DZETA / 8))  # lattice: rows reused
+    zeta = CURVE_DZETA * np.arange(n_zeta + 1)
+    rows = []
+    for j in range(j0, j1 + 1):  # one batched solve per row
+        lnm = _curve_row(j, n_zeta)
+        sp = CubicSpline(zeta, lnm, bc_type=((1, 0.0), "not-a-knot"))
+        end = [float(lnm[-1]), float(sp(zeta[-1], 1))]
+        rows.append(np.concatenate([sp.c.T.ravel(), end]))
+    return CubicCurve(np.ascontiguousarray(rows), j0 * CURVE_DA, float(zeta[-1]))
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside
+class RideLaws:
+    """Force laws of a ride (physics.md sections 2-3); the defaults are the baseline.
+
+    Wheel/rail: ``Q = max(0, S(y) + c_t (y' ))`` with the spring part ``S`` by ``contact``:
+    ``linear`` ``KE y``; ``void`` ``alpha KE y`` for ``y < g``, ``alpha KE g + KE (y - g)``
+    beyond, ``g`` = ``field`` (m, per rail on the track grid, 0 = sound); ``cubic``
+    ``KE y m(|y| / y_c; A)``, ``A`` = ``field`` (``beta a`` of the modulus whose Winkler
+    stiffness is the node's KE), ``m`` from ``curve``. Damping ``c_t = c_t0 (KE / KE_0)^n``
+    (``c_t0`` the vehicle's ``c_t`` when None). Secondary ``F_s = k_s dz + c_s dz' + mu_w k_s
+    dz tanh(dz' / 0.01 m/s)``, ``c_s`` the vehicle's when None.
+    """
+
+    contact: str = "linear"
+    alpha: float = 1.0
+    field: np.ndarray | None = None
+    y_c_m: float = math.inf
+    curve: CubicCurve | None = None
+    c_t0_Ns_per_m: float | None = None
+    c_t_exponent: float = 0.0
+    mu_w: float = 0.0
+    c_s_Ns_per_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.contact not in LAW_IDS:
+            raise ValueError(f"unknown contact law {self.contact!r} ({', '.join(LAW_IDS)})")
+        if (self.contact != "linear") != (self.field is not None):
+            raise ValueError("the void and cubic laws need a field on the track grid")
+        if (self.contact == "cubic") != (self.curve is not None):
+            raise ValueError("the cubic law needs a curve (and only it takes one)")
+
+    def travel(self, sign: int) -> RideLaws:
+        """The laws on the travel grid of :func:`travel_track` (fields reversed for -1)."""
+        if sign > 0 or self.field is None:
+            return self
+        return dataclasses.replace(self, field=np.ascontiguousarray(self.field[:, ::-1]))
+
+    def vehicle(self, params: VehicleParams) -> VehicleParams:
+        """The car as ridden: ``c_s`` replaced where the laws set it (friction_wedge)."""
+        if self.c_s_Ns_per_m is None:
+            return params
+        return dataclasses.replace(params, c_s=float(self.c_s_Ns_per_m))
+
+    def packed(self, params: VehicleParams, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(law, fld, ctab)`` for the compiled functions, on a track grid of ``n`` nodes."""
+        law = np.zeros(N_LAW)
+        law[L_ID] = LAW_IDS[self.contact]
+        law[L_ALPHA] = self.alpha
+        law[L_INV_YC] = 1.0 / self.y_c_m
+        law[L_CT0] = params.c_t if self.c_t0_Ns_per_m is None else self.c_t0_Ns_per_m
+        law[L_NCT] = self.c_t_exponent
+        law[L_INV_KE0] = 1.0 / KE_REF_N_PER_M
+        law[L_MU] = self.mu_w
+        law[L_INV_V0] = 1.0 / WEDGE_V0_MPS
+        law[L_INV_DZ], law[L_DZ], law[L_INV_DA] = 1.0 / CURVE_DZETA, CURVE_DZETA, 1.0 / CURVE_DA
+        fld = np.zeros((2, 2)) if self.field is None else np.ascontiguousarray(self.field)
+        if fld.shape != (2, n) and self.field is not None:
+            raise ValueError(f"law field has shape {fld.shape}, track grid (2, {n})")
+        ctab = np.zeros((4, 6))
+        if self.curve is not None:
+            law[L_A0] = self.curve.A0
+            ctab = self.curve.table
+        return law, fld, ctab
+
+    def describe(self) -> dict:
+        """What the truth records of these laws."""
+        c0 = "vehicle c_t" if self.c_t0_Ns_per_m is None else self.c_t0_Ns_per_m
+        out: dict = {"contact": self.contact}
+        if self.contact == "void":
+            out["alpha"] = self.alpha
+        if self.contact == "cubic":
+            out["y_c_mm"] = self.y_c_m * 1e3 if math.isfinite(self.y_c_m) else "inf"
+        out.update(c_t0_Ns_per_m=c0, c_t_exponent=self.c_t_exponent,
+                   KE_0_kN_per_mm=KE_REF_N_PER_M * 1e-6, mu_w=self.mu_w,
+                   wedge_v0_mps=WEDGE_V0_MPS,
+                   c_s_Ns_per_m="vehicle c_s" if self.c_s_Ns_per_m is None
+                   else self.c_s_Ns_per_m)
+        return out
+
+
+BASELINE = RideLaws()
+
+
+def void_gap_m(track: Track, intervals, smooth_m: float = SMOOTH_M) -> np.ndarray:
+    """Gap field (2, n) in m on ``track``'s grid: nodes inside an interval ``(s0_m, s1_m,
+    g_left_mm, g_right_mm)`` (ends included; the largest gap where they overlap) take its
+    gap, 0 elsewhere, then smoothed like KE (``smooth_stiffness`` over ``smooth_m``: a point
+    spring cannot carry a sharper change, physics.md section 2)."""
+    x = track.x_m
+    gap = np.zeros((2, track.n))
+    for s0, s1, gl, gr in intervals:
+        inside = (x >= min(s0, s1)) & (x <= max(s0, s1))
+        gap[0, inside] = np.maximum(gap[0, inside], gl * 1e-3)
+        gap[1, inside] = np.maximum(gap[1, inside], gr * 1e-3)
+    return smooth_stiffness(gap, track.dx_m, smooth_m) if smooth_m > 0 else gap
+
+
+def cubic_laws(track: Track, y_c_mm: float, EI_Nm2: float, a_m: float,
+               P_max_N: float = P_CURVE_MAX_N, **base) -> RideLaws:
+    """The cubic wheel law on ``track`` (its KE the smoothed Winkler KE of ``u1``): at each
+    node the two-wheel curve of the modulus whose Winkler stiffness is the node's KE, so that
+    ``S'(0) = KE``. ``y_c_mm = inf`` is the linear law exactly (``m = 1``: no solve)."""
+    A = A_of_KE(track.KE_N_per_m, EI_Nm2, a_m)
+    y_c = float(y_c_mm) * 1e-3
+    if math.isinf(y_c):
+        j0 = int(np.floor(A.min() / CURVE_DA)) - 2
+        n_rows = int(np.ceil(A.max() / CURVE_DA)) + 3 - j0
+        curve = CubicCurve(np.zeros((n_rows, 4 * 8 + 2)), j0 * CURVE_DA, 8 * CURVE_DZETA)
+    else:
+        eta_max = P_max_N / (float(track.KE_N_per_m.min()) * y_c)  # S >= KE y: a bound
+        curve = cubic_curve(float(A.min()), float(A.max()), eta_max)
+    return RideLaws(contact="cubic", field=A, y_c_m=y_c, curve=curve, **base)
+
+
+def ride_laws(spec: dict | None, track: Track, *, voids=(), EI_Nm2: float,
+              a_m: float) -> RideLaws:
+    """The laws of a hidden effect's ``spec`` (``hidden.simulation_laws``: ``contact``
+    (``void`` / ``cubic``), ``alpha``, ``y_c_mm``, ``c_t0_Ns_per_m``, ``c_t_exponent``,
+    ``mu_w``, ``c_s_Ns_per_m``) on ``track`` (on ``s``); ``voids``: ``(s0_m, s1_m, g_left_mm,
+    g_right_mm)`` for the void law. None: the baseline."""
+    if not spec:
+        return BASELINE
+    spec = dict(spec)
+    contact = spec.pop("contact", "linear")
+    alpha = spec.pop("alpha", 1.0)
+    y_c_mm = spec.pop("y_c_mm", math.inf)
+    base = {k: v for k, v in spec.items() if v is not None}
+    if contact == "cubic":
+        return cubic_laws(track, y_c_mm, EI_Nm2, a_m, **base)
+    if contact == "void":
+        return RideLaws(contact="void", alpha=float(alpha), field=void_gap_m(track, voids),
+                        **base)
+    return RideLaws(**base)
+
+
+def static_state(params: VehicleParams, track: Track, laws: RideLaws, x_m: float,
+                 speed: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """State (39,) at rest in static equilibrium with axle 1 at ``x_m``: the linear solve of
+    ``model.static_equilibrium`` for the linear law, then (void, cubic) Newton on the 19
+    static equations with the law's springs (``_static_springs``)."""
+    y = Model(params, track, speed).static_state(float(x_m))
+    if laws.contact == "linear":
+        return y
+    par, tab, vtab = _packed(params, track, speed)
+    law, fld, ctab = laws.packed(params, track.n)
+    K0, _ = stiffness_damping(params, 0.0, 0.0)
+    f_g = G_MPS2 * mass_vector(params) * np.r_[1.0, 0.0, 0.0, np.ones(4), np.zeros(4),
+                                               np.ones(8)]
+    S, dS = np.empty(8), np.empty(8)
+    w = np.arange(Z_W0, N_DOF)
+    for _ in range(60):
+        _static_springs(y, par, tab, vtab, law, fld, ctab, S, dS)
+        resid = K0 @ y[:N_DOF] - f_g
+        resid[w] += S
+        J = K0.copy()
+        J[w, w] += dS
+        dq = np.linalg.solve(J, -resid)
+        y[:N_DOF] += dq
+        if np.abs(dq).max() < 1e-13:
+            _static_springs(y, par, tab, vtab, law, fld, ctab, S, dS)
+            resid = K0 @ y[:N_DOF] - f_g
+            resid[w] += S
+            if np.abs(resid).max() < 1e-6 * f_g.max():
+                return y
+    raise RuntimeError("static equilibrium with the hidden laws did not converge")
+
+
 # ----------------------------------------------------------------------------- the ride
 
 
@@ -245,33 +725,43 @@ class Ride:
 def ride(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray],
          x_start_m: float, x_out_m: np.ndarray, *, rtol: float = RTOL,
          atol: np.ndarray | None = None, breakpoints: bool = True,
-         progress: Callable[[float], None] | None = None) -> Ride:
+         progress: Callable[[float], None] | None = None,
+         laws: RideLaws | None = None) -> Ride:
     """Wheel loads of ``params`` at axle-1 positions ``x_out_m`` (increasing, >= x_start_m).
 
     ``track`` and ``speed`` ``(x_m, v_mps)`` (uniform grid, linear between) are in the car's
-    travel coordinate. The car starts at rest in static equilibrium at ``x_start_m``. DOP853
-    with ``rtol`` and ``atol`` (default :func:`atol_vector`), outputs where axle 1 reaches
-    each ``x_out_m`` (at the exact travel time), stepping to every input kink
-    (``breakpoints``; False: one plain ``solve_ivp`` call with ``t_eval``, for checks).
+    travel coordinate, and so are the fields of ``laws`` (default the baseline). The car
+    starts at rest in static equilibrium at ``x_start_m``. DOP853 with ``rtol`` and ``atol``
+    (default :func:`atol_vector`), outputs where axle 1 reaches each ``x_out_m`` (at the exact
+    travel time), stepping to every input kink (``breakpoints``; False: one plain
+    ``solve_ivp`` call with ``t_eval``, for checks).
     """
     x_out = np.asarray(x_out_m, dtype=np.float64)
     if x_out.size == 0 or (np.diff(x_out) < 0).any() or x_out[0] < x_start_m:
         raise ValueError("x_out_m must be non-empty, increasing and from x_start_m on")
-    model = Model(params, track, speed)
-    f = deriv(params, track, speed)
+    laws = BASELINE if laws is None else laws
+    car = laws.vehicle(params)
+    f = deriv(params, track, speed, laws)
+    par, tab, vtab = _packed(car, track, speed)
+    packed = laws.packed(params, track.n)
+
+    def loads_of(states: np.ndarray) -> np.ndarray:
+        return _loads(np.ascontiguousarray(states), par, tab, vtab, *packed)
+
     atol = atol_vector() if atol is None else atol
     t0 = float(travel_time_s(np.array([x_start_m]), speed)[0])
     t_out = travel_time_s(x_out, speed) - t0
-    y0 = model.static_state(float(x_start_m))
+    y0 = static_state(car, track, laws, float(x_start_m), speed)
     wall = time.perf_counter()
     if not breakpoints:
         sol = solve_ivp(f, (0.0, float(t_out[-1])), y0, method="DOP853", t_eval=t_out,
                         rtol=rtol, atol=atol)
         if not sol.success:
             raise RuntimeError(f"reference ride failed: {sol.message}")
-        return Ride(model.wheel_loads(sol.y), t_out, int(sol.nfev), int(sol.t.size),
+        return Ride(loads_of(sol.y), t_out, int(sol.nfev), int(sol.t.size),
                     time.perf_counter() - wall)
-    kinks = kink_positions(track, model.offsets_m, speed[0], float(x_start_m), float(x_out[-1]))
+    kinks = kink_positions(track, wheel_offsets_m(params), speed[0], float(x_start_m),
+                           float(x_out[-1]))
     t_stop = np.append(travel_time_s(kinks, speed) - t0, t_out[-1])
     t_stop = t_stop[t_stop > 0.0]
     Q = np.empty((8, x_out.size))
@@ -288,7 +778,7 @@ def ride(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarra
             n_buf += take
             k += take
             if n_buf == buf.shape[1] or n_done + n_buf == x_out.size:
-                Q[:, n_done:n_done + n_buf] = model.wheel_loads(buf[:, :n_buf])
+                Q[:, n_done:n_done + n_buf] = loads_of(buf[:, :n_buf])
                 n_done += n_buf
                 n_buf = 0
 
@@ -320,31 +810,37 @@ def ride(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarra
 def run_loads(params: VehicleParams, track: Track, s_out_m: np.ndarray, sign: int,
               s_first_m: float, speed_travel: tuple[np.ndarray, np.ndarray], *,
               lead_m: float = LEAD_M, rtol: float = RTOL,
-              progress: Callable[[float], None] | None = None) -> Ride:
+              progress: Callable[[float], None] | None = None,
+              laws: RideLaws | None = None) -> Ride:
     """A run's wheel loads at axle-1 positions ``s_out_m`` (in travel order).
 
     ``track`` on ``s`` (:func:`fine_track`), ``sign`` +1 increasing / -1 decreasing,
     ``speed_travel`` ``(travel_m, v_mps)`` with travel measured from ``s_first_m`` (the
-    ``odometer.RunPlan`` table). The car starts ``lead_m`` before the first output.
+    ``odometer.RunPlan`` table), ``laws`` on ``track``'s grid (:func:`ride_laws`; default the
+    baseline). The car starts ``lead_m`` before the first output.
     """
     X = sign * (np.asarray(s_out_m, dtype=np.float64) - s_first_m)
     trk = travel_track(track, sign, s_first_m)
+    tlaws = None if laws is None else laws.travel(sign)
     return ride(params, trk, speed_travel, float(X[0]) - lead_m, X, rtol=rtol,
-                progress=progress)
+                progress=progress, laws=tlaws)
 
 
 def wheel_load_history(s_m: np.ndarray, track: Track,
                        speed_travel: tuple[np.ndarray, np.ndarray], s_first_m: float,
                        vehicle: VehicleParams, direction: str = "increasing",
-                       progress: Callable[[float], None] | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       progress: Callable[[float], None] | None = None,
+                       laws: RideLaws | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Measuring-wheel (axle 1) loads ``(P_left_kN, P_right_kN)`` at a run's samples ``s_m``:
-    the ``dynamic_load`` hidden effect's hook (the instantaneous, unfiltered load).
+    the ``dynamic_load`` hidden effect's hook (the instantaneous, unfiltered load), and the
+    load channels' under a simulation-side hidden effect.
 
     ``track``: :func:`fine_track` of the truth (on ``s``); ``speed_travel``:
     ``(travel_m, v_mps)``, the true speed against travel from ``s_first_m``; ``vehicle``: the
-    run's car; ``direction`` of travel.
+    run's car; ``direction`` of travel; ``laws``: the hidden effect's force laws on
+    ``track``'s grid (:func:`ride_laws`), default the baseline.
     """
     sign = 1 if direction == "increasing" else -1
-    res = run_loads(vehicle, track, s_m, sign, s_first_m, speed_travel, progress=progress)
+    res = run_loads(vehicle, track, s_m, sign, s_first_m, speed_travel, progress=progress,
+                    laws=laws)
     return res.Q_N[0] * 1e-3, res.Q_N[1] * 1e-3

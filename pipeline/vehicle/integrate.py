@@ -220,11 +220,12 @@ def _contact(y, yd, inp, k, F, C):
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _deriv(y, scale, veh, F, C, wedge, inp, out):
+def _deriv(y, scale, veh, F, C, wedge, inp, out, Qw):
     """``out = scale * d[q, q']/dt`` for state ``y`` (38,) with track input ``inp`` (7, 8).
 
-    ``scale`` = 1/v gives ``d/dx`` (kernel), 1 gives ``d/dt`` (reference wrapper).
-    Returns the bit mask of wheels out of contact (the force law clipped at zero).
+    ``scale`` = 1/v gives ``d/dx`` (kernel), 1 gives ``d/dt`` (reference wrapper). The wheel
+    loads (N, clipped at zero) go to ``Qw`` (8,). Returns the bit mask of wheels out of
+    contact (the force law clipped at zero).
     """
     mc, Jth, Jph, lc, bs = veh[V_MC], veh[V_JTH], veh[V_JPH], veh[V_LC], veh[V_BS]
     mf, Jf, a, mw, g = veh[V_MF], veh[V_JF], veh[V_A], veh[V_MW], veh[V_G]
@@ -266,6 +267,7 @@ def _deriv(y, scale, veh, F, C, wedge, inp, out):
             if Q < 0.0:
                 Q = 0.0
                 lost |= 1 << k
+            Qw[k] = Q
             out[30 + k] = gs + (Fp - Q) * smw
         out[22 + j] = gs + (Fs - sFp) * smf
         out[26 + j] = mFp * sJf
@@ -293,6 +295,7 @@ def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F
     k3 = np.empty(N_Y)
     k4 = np.empty(N_Y)
     tmp = np.empty(N_Y)
+    Qs = np.empty(8)
     i0 = np.zeros((N_INP, 8))
     im = np.zeros((N_INP, 8))
     v1 = _speed(x, vconst, vx0, vidx, vtab)
@@ -302,18 +305,18 @@ def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F
         v0 = v1
         vm = _speed(xs + 0.5 * hs, vconst, vx0, vidx, vtab)
         v1 = _speed(xs + hs, vconst, vx0, vidx, vtab)
-        _deriv(y, 1.0 / v0, veh, F, C, wedge, i0, k1)
+        _deriv(y, 1.0 / v0, veh, F, C, wedge, i0, k1, Qs)
         _inputs(xs + 0.5 * hs, vm, veh, off, T, x0, idx, ctl, F, C, beta, im)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * hs * k1[i]
-        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2)
+        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2, Qs)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * hs * k2[i]
-        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3)
+        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3, Qs)
         _inputs(xs + hs, v1, veh, off, T, x0, idx, ctl, F, C, beta, i0)
         for i in range(N_Y):
             tmp[i] = y[i] + hs * k3[i]
-        _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i0, k4)
+        _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i0, k4, Qs)
         for i in range(N_Y):
             y[i] += hs / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
@@ -342,19 +345,20 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
     tmp = np.empty(N_Y)
     im = np.zeros((N_INP, 8))
     i1 = np.zeros((N_INP, 8))
-    Qk = np.empty(8)
+    Qk = np.empty(8)  # loads at the newest state: the FSAL stage computes them
+    Qs = np.empty(8)
     refined = 0
     filt = lp.size > 0
-    nbuf = nsteps + 1 if filt else 1
-    Rq = np.empty((8, nbuf))  # loads of every step, for the low-pass
-    dts = np.empty(nbuf)  # time of each step (s)
+    pad = min(LP_PAD, nsteps) if filt else 0
+    Rq = np.empty((nsteps + 1 + 2 * pad if filt else 1, 8))  # every step's loads, padded
+    dts = np.empty(nsteps + 1 if filt else 1)  # time of each step (s)
     v1 = _speed(xb, vconst, vx0, vidx, vtab)
     _inputs(xb, v1, veh, off, T, x0, idx, ctl, F, C, beta, i1)
-    m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1)
+    m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1, Qs)
     _loads(y, i1, F, C, Qk)
     Qout[:, 0] = Qk
     if filt:
-        Rq[:, 0] = Qk
+        Rq[pad] = Qk
     if store:
         Sout[:, 0] = y
     for s in range(nsteps):
@@ -365,16 +369,16 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
         _inputs(x + h, v1, veh, off, T, x0, idx, ctl, F, C, beta, i1)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * h * k1[i]
-        m2 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2)
+        m2 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2, Qs)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * h * k2[i]
-        m3 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3)
+        m3 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3, Qs)
         for i in range(N_Y):
             tmp[i] = y[i] + h * k3[i]
-        m4 = _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i1, k4)
+        m4 = _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i1, k4, Qs)
         for i in range(N_Y):
             yn[i] = y[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1)  # next step's first stage
+        m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk)  # next step's first stage
         err = 0.0  # on the wheels' displacements and velocities: they carry every fast mode
         for i in range(Z_W0, N_DOF):
             j = N_DOF + i
@@ -386,44 +390,39 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
             n = nref[1] if contact else nref[0]
             _rk4_plain(yn, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F,
                        C, beta, wedge)  # fmt: skip
-            m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1)
+            m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk)
             refined += 1
         y, yn = yn, y
         m1 = m5
         if filt:
-            _loads(y, i1, F, C, Qk)
-            Rq[:, s + 1] = Qk
+            Rq[pad + s + 1] = Qk
             dts[s] = h / vm
         if (s + 1) % nsub == 0:
             j = (s + 1) // nsub
             if not filt:
-                _loads(y, i1, F, C, Qk)
                 Qout[:, j] = Qk
             if store:
                 Sout[:, j] = y
     if filt and nsteps > 0:
-        _filtfilt(lp, Rq, dts, nsub, Qout)
+        _filtfilt(lp, Rq, pad, dts, nsub, Qout)
     return refined
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _filtfilt(lp, R, dts, nsub, Qout):
-    """``scipy.signal.sosfiltfilt`` of the loads ``R`` (8, N) with the kernel's filter ``lp``,
-    sampled every ``nsub``-th into ``Qout``: odd extension by ``LP_PAD`` samples at both ends,
-    forward pass from rest at the first padded value, backward pass from rest at the last.
-    Sample ``i`` to ``i+1`` takes ``dts[i]`` s (the padding repeats the end intervals): at a
-    constant interval this is sosfiltfilt to rounding; at a varying one the coefficients follow
-    the interval, so the cutoff stays 25 Hz in time."""
-    N = R.shape[1]
-    p = min(LP_PAD, N - 1)
-    E = N + 2 * p
-    X = np.empty((E, 8))  # padded series, sample-major: one sample's wheels are adjacent
-    for w in range(8):
-        for e in range(p):
-            X[e, w] = 2.0 * R[w, 0] - R[w, p - e]
-            X[p + N + e, w] = 2.0 * R[w, N - 1] - R[w, N - 2 - e]
-        for i in range(N):
-            X[p + i, w] = R[w, i]
+def _filtfilt(lp, X, p, dts, nsub, Qout):
+    """``scipy.signal.sosfiltfilt`` of the loads in ``X[p:-p]`` (N, 8), in place, with the
+    kernel's filter ``lp``, sampled every ``nsub``-th into ``Qout`` (8, .): odd extension into
+    the ``p`` (``LP_PAD``) rows at both ends, forward pass from rest at the first padded value,
+    backward pass from rest at the last. Sample ``i`` to ``i+1`` takes ``dts[i]`` s (the
+    padding repeats the end intervals): at a constant interval this is sosfiltfilt to
+    rounding; at a varying one the coefficients follow the interval, so the cutoff stays 25 Hz
+    in time."""
+    E = X.shape[0]
+    N = E - 2 * p
+    for e in range(p):
+        for w in range(8):
+            X[e, w] = 2.0 * X[p, w] - X[2 * p - e, w]
+            X[p + N + e, w] = 2.0 * X[p + N - 1, w] - X[p + N - 2 - e, w]
     dt = np.empty(E)  # dt[e]: interval from padded sample e to e + 1
     for e in range(E):
         dt[e] = dts[min(max(e - p, 0), N - 2)]
@@ -446,22 +445,26 @@ def _lp_pass(lp, X, dt, e0, e1, step, c, z):
     (transposed direct form II), in place; sample e's interval is ``dt[e-1]`` going forward,
     ``dt[e]`` going back. Coefficients are recomputed only when the interval changes."""
     last = -1.0
+    z0, z1, z2, z3 = z[0].copy(), z[1].copy(), z[2].copy(), z[3].copy()
+    b0 = b1 = b2 = a1 = a2 = B0 = B1 = B2 = A1 = A2 = 0.0
     for e in range(e0, e1, step):
         d = dt[e - 1] if step > 0 else dt[e]
-        if d != last:
+        if abs(d - last) > 1e-6 * d:  # the cutoff moves by < 1e-6 relative in between
             _lp_sections(lp, d, c)
             last = d
-        b0, b1, b2, a1, a2 = c[0, 0], c[0, 1], c[0, 2], c[0, 3], c[0, 4]
-        B0, B1, B2, A1, A2 = c[1, 0], c[1, 1], c[1, 2], c[1, 3], c[1, 4]
+            b0, b1, b2, a1, a2 = c[0, 0], c[0, 1], c[0, 2], c[0, 3], c[0, 4]
+            B0, B1, B2, A1, A2 = c[1, 0], c[1, 1], c[1, 2], c[1, 3], c[1, 4]
+        row = X[e]
         for w in range(8):  # the wheels are independent: this loop vectorises
-            x = X[e, w]
-            y1 = b0 * x + z[0, w]
-            z[0, w] = b1 * x - a1 * y1 + z[1, w]
-            z[1, w] = b2 * x - a2 * y1
-            y2 = B0 * y1 + z[2, w]
-            z[2, w] = B1 * y1 - A1 * y2 + z[3, w]
-            z[3, w] = B2 * y1 - A2 * y2
-            X[e, w] = y2
+            x = row[w]
+            y1 = b0 * x + z0[w]
+            z0[w] = b1 * x - a1 * y1 + z1[w]
+            z1[w] = b2 * x - a2 * y1
+            y2 = B0 * y1 + z2[w]
+            z2[w] = B1 * y1 - A1 * y2 + z3[w]
+            z3[w] = B2 * y1 - A2 * y2
+            row[w] = y2
+    z[0], z[1], z[2], z[3] = z0, z1, z2, z3
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
@@ -525,7 +528,8 @@ def deriv_time(state, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, 
     inp = np.zeros((N_INP, 8))
     _inputs(x, v, veh, off, T, x0, idx, ctl, F, C, beta, inp)
     out = np.empty(X_POS + 1)
-    _deriv(state[:N_Y], 1.0, veh, F, C, wedge, inp, out)
+    Qs = np.empty(8)
+    _deriv(state[:N_Y], 1.0, veh, F, C, wedge, inp, out, Qs)
     out[X_POS] = v
     return out
 
