@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.survey import M_PER_MI
@@ -142,22 +143,37 @@ def plan(params: VehicleParams, track: Track, speed, laws: ForceLaws, chunk_m: f
                        output_dx_m=DX_M, laws=laws, lowpass_hz=LOWPASS_HZ)
 
 
-def wheel_load_rows(x_m: np.ndarray, Q_N: np.ndarray, speed_v: np.ndarray, params,
-                    layout: Layout, *, case: str, ids: dict) -> pl.DataFrame:
-    """Long WHEEL_LOADS rows for one stretch (loads already 25 Hz low-passed at the
-    integration step, before sampling: docs/vehicle.md), each wheel at its own milepost."""
-    Q = Q_N / 1e3
+def wheel_load_table(x_m: np.ndarray, Q_N: np.ndarray, speed_v: np.ndarray, params,
+                     layout: Layout, *, case: str, ids: dict) -> pa.Table:
+    """Long WHEEL_LOADS rows (``schemas.warehouse.WHEEL_LOADS.arrow_schema()``) for one
+    stretch: axle-1 positions ``x_m`` (m of chainage), loads ``Q_N`` (8, n) in N (already 25 Hz
+    low-passed at the integration step, before sampling: docs/vehicle.md), speed (m/s); each
+    wheel at its own milepost. Built in Arrow directly: the id columns are one value repeated,
+    made by expanding a one-entry dictionary rather than from Python lists."""
+    n = x_m.size
     offsets = wheel_offsets_m(params)
-    frames = [
-        pl.DataFrame({"milepost": layout.milepost(x_m - offsets[i]), "Q_kN": Q[i],
-                      "speed_mps": speed_v})
-        .with_columns(wheel=pl.lit(wheel), rail=pl.lit(wheel[-1]))
-        for i, wheel in enumerate(WHEEL_NAMES)
-    ]
-    return wh.WHEEL_LOADS.conform(pl.concat(frames).with_columns(
-        survey_id=pl.lit(ids["survey_id"]), line_id=pl.lit(ids["line_id"]),
-        model_run_id=pl.lit(ids["model_run_id"]), vehicle=pl.lit(params.name),
-        Q_static_kN=pl.lit(params.static_wheel_load_N / 1e3), stiffness_case=pl.lit(case)))
+    per_wheel = np.repeat(np.arange(8, dtype=np.int32), n)
+
+    def same(value: str) -> pa.Array:
+        return pa.DictionaryArray.from_arrays(pa.array(np.zeros(8 * n, dtype=np.int32)),
+                                              pa.array([value])).cast(pa.string())
+
+    def by_wheel(values) -> pa.Array:
+        return pa.DictionaryArray.from_arrays(pa.array(per_wheel), pa.array(values)).cast(
+            pa.string())
+
+    cols = {
+        "survey_id": same(ids["survey_id"]), "line_id": same(ids["line_id"]),
+        "model_run_id": same(ids["model_run_id"]), "vehicle": same(params.name),
+        "wheel": by_wheel(list(WHEEL_NAMES)), "rail": by_wheel([w[-1] for w in WHEEL_NAMES]),
+        "milepost": pa.array(layout.milepost(x_m[None, :] - offsets[:8, None]).ravel()),
+        "Q_kN": pa.array((np.asarray(Q_N, dtype=np.float64) / 1e3).ravel()),
+        "Q_static_kN": pa.array(np.full(8 * n, params.static_wheel_load_N / 1e3)),
+        "speed_mps": pa.array(np.tile(np.asarray(speed_v, dtype=np.float64), 8)),
+        "stiffness_case": same(case),
+    }
+    schema = wh.WHEEL_LOADS.arrow_schema()
+    return pa.table([cols[f.name] for f in schema], schema=schema)
 
 
 def save_plan(params: VehicleParams, track_path: Path, laws: ForceLaws, chunk_m: float) -> dict:
@@ -176,21 +192,27 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, bat
     track, layout, speed = load_track(track_path, case)
     with open(track_path / "plan.pkl", "rb") as fh:
         p = pickle.load(fh)
-    results = run_batch(params, track, speed, p, batch, laws=laws)
+    # Only the batch's stretch of the (memory-mapped) track is read: axle 1's range, the car
+    # behind it, a metre of slack.
+    lo = p.x_m[p.i_begin[batch].min()] - wheel_offsets_m(params)[-1] - 1.0
+    nodes = track.window_nodes(lo, p.x_m[p.i_stop[batch].max()] + 1.0)
+    results = run_batch(params, track.window(nodes), speed, p, batch, laws=laws.window(nodes))
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(".tmp")
     rows = 0
     # One row group per chunk, written as it is made: the long rows of a whole batch (100 km:
     # 3 M rows with their id strings) never sit in memory at once.
-    with pq.ParquetWriter(tmp, wh.WHEEL_LOADS.arrow_schema(), compression="zstd") as writer:
+    schema = wh.WHEEL_LOADS.arrow_schema()
+    strings = [f.name for f in schema if pa.types.is_string(f.type)]
+    with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=strings) as writer:
         for c in batch:
             r = results.pop(c)
             sl = slice(p.i_keep[c], p.i_end[c] + 1)
             x = p.x_m[sl]
             v = np.interp(x, speed[0], speed[1])
-            df = wheel_load_rows(x, r.Q_N, v, params, layout, case=case, ids=ids)
-            writer.write_table(df.to_arrow().cast(writer.schema))
-            rows += df.height
+            table = wheel_load_table(x, r.Q_N, v, params, layout, case=case, ids=ids)
+            writer.write_table(table)
+            rows += table.num_rows
     tmp.replace(out_path)  # a part exists only when whole (the flow's cache trusts it)
     return rows
 

@@ -15,6 +15,7 @@ from scipy.integrate import cumulative_simpson
 from scipy.ndimage import gaussian_filter1d
 
 from pipeline.vehicle.integrate import (
+    STABILITY,
     Kernel,
     lowpass_25hz,
     lowpass_25hz_distance,
@@ -352,7 +353,7 @@ def test_chunk_plan_partitions_output_grid():
     np.testing.assert_array_equal(kept, np.arange(plan.x_m.size))
     assert (plan.i_keep - plan.i_begin)[1:].min() * 0.25 >= 300.0
     assert plan.i_begin[0] == 0
-    assert plan.dt_s <= 0.8 * rk4_stable_dt(P, track.KE_N_per_m.max()) + 1e-12
+    assert plan.dt_s <= STABILITY * rk4_stable_dt(P, track.KE_N_per_m.max()) + 1e-12
     assert np.all(plan.h_m / 20.0 <= plan.dt_s + 1e-12)
 
 

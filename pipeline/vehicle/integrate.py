@@ -106,19 +106,27 @@ def track_table(track: Track, window: tuple[int, int] | None = None) -> np.ndarr
     cell ``int(u)``, ``t = u - cell``.
     """
     i0, i1 = (0, track.n) if window is None else window
-    KE, r, m = (a[:, i0:i1] for a in (track.KE_N_per_m, track.r_m, track.r_step_m))
     n = i1 - i0
-    T = np.zeros((2, n + 1, 6))
-    p0, p1, m0, m1 = r[:, :-1], r[:, 1:], m[:, :-1], m[:, 1:]
-    T[:, 1:n, 0] = KE[:, :-1]
-    T[:, 1:n, 1] = KE[:, 1:] - KE[:, :-1]
-    T[:, 1:n, 2] = p0
-    T[:, 1:n, 3] = m0
-    T[:, 1:n, 4] = -3 * p0 + 3 * p1 - 2 * m0 - m1
-    T[:, 1:n, 5] = 2 * p0 - 2 * p1 + m0 + m1
-    T[:, 0, 0], T[:, 0, 2] = KE[:, 0], r[:, 0]
-    T[:, n, 0], T[:, n, 2] = KE[:, -1], r[:, -1]
-    return np.ascontiguousarray(T.transpose(1, 0, 2).reshape(n + 1, 12))  # rails side by side
+    T = np.zeros((n + 1, 12))  # rails side by side: columns 6*rail + coefficient
+    # One rail at a time, straight into place: no (2, n) stacks of the whole track.
+    lo, hi = max(0, i0 - 1), min(track.n, i1 + 1)  # a node to spare for the slopes
+    for rail, (ke, prof) in enumerate(((track.KE_left_kN_per_mm, track.profile_left_mm),
+                                       (track.KE_right_kN_per_mm, track.profile_right_mm))):
+        KE = np.asarray(ke[i0:i1]) * 1e6
+        rr = -np.asarray(prof[lo:hi]) * 1e-3
+        m = np.gradient(rr)[i0 - lo : i0 - lo + n]  # = Track.r_step_m on these nodes
+        r = rr[i0 - lo : i0 - lo + n]
+        c = 6 * rail
+        p0, p1, m0, m1 = r[:-1], r[1:], m[:-1], m[1:]
+        T[1:n, c] = KE[:-1]
+        T[1:n, c + 1] = KE[1:] - KE[:-1]
+        T[1:n, c + 2] = p0
+        T[1:n, c + 3] = m0
+        T[1:n, c + 4] = -3 * p0 + 3 * p1 - 2 * m0 - m1
+        T[1:n, c + 5] = 2 * p0 - 2 * p1 + m0 + m1
+        T[0, c], T[0, c + 2] = KE[0], r[0]
+        T[n, c], T[n, c + 2] = KE[-1], r[-1]
+    return T
 
 
 def law_table(laws: ForceLaws, track: Track, window: tuple[int, int] | None = None):
@@ -689,6 +697,7 @@ class ChunkPlan:
     overlap_m: float
     step_tol_N: float = STEP_TOL_N
     lowpass_hz: float | None = None
+    KE_hi_N_per_m: float | None = None  # stiffest contact of the whole track (error weights)
 
     @property
     def n_chunks(self) -> int:
@@ -745,7 +754,7 @@ def plan_chunks(
         nsub[c] = max(1, int(math.ceil(output_dx_m / (v_lo * dt) - 1e-9)))
     return ChunkPlan(
         x, i_begin, i_keep, i_end, i_stop, output_dx_m / nsub, nsub, dt, float(overlap_m),
-        step_tol_N, lowpass_hz,
+        step_tol_N, lowpass_hz, KE_hi,
     )  # fmt: skip
 
 
@@ -780,7 +789,8 @@ def run_batch(
     xb = x[plan.i_begin[sel]]
     k = Kernel(params, track, speed_mps, laws, float(xb.min()), float(x[plan.i_end[sel]].max()))
     y0 = np.stack([k.model.static_state(float(xi))[:N_Y] for xi in xb])
-    wtol = error_weights(params, max_tangent_stiffness(track, laws, params)) / plan.step_tol_N
+    KE_hi = plan.KE_hi_N_per_m or max_tangent_stiffness(track, laws, params)
+    wtol = error_weights(params, KE_hi) / plan.step_tol_N  # one tolerance over the whole plan
     Q, S, refined = run_chunks(
         y0,
         xb,

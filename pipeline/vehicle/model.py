@@ -128,6 +128,21 @@ class Track:
     def n(self) -> int:
         return self.KE_left_kN_per_mm.shape[0]
 
+    def window_nodes(self, x_lo_m: float, x_hi_m: float, spare: int = 4) -> tuple[int, int]:
+        """Node range [i0, i1) covering [x_lo_m, x_hi_m] (m) with ``spare`` nodes each side."""
+        i0 = int(np.floor((x_lo_m - self.x0_m) / self.dx_m)) - spare
+        i1 = int(np.ceil((x_hi_m - self.x0_m) / self.dx_m)) + 1 + spare
+        i0, i1 = max(0, i0), min(self.n, i1)
+        return (i0, i1) if i1 - i0 >= 2 else (max(0, min(i0, self.n - 2)), max(2, i1))
+
+    def window(self, nodes: tuple[int, int]) -> Track:
+        """The same track over nodes [i0, i1) only (a copy, so a long memory-mapped track
+        costs a batch its window, not its length). Rail slopes inside match the whole track's
+        except on the window's two end nodes: keep a few spare nodes beyond what is used."""
+        i0, i1 = nodes
+        return Track(self.x0_m + i0 * self.dx_m, self.dx_m,
+                     *(np.array(getattr(self, f)[i0:i1]) for f in _TRACK_ARRAYS))
+
     @property
     def x_m(self) -> np.ndarray:
         return self.x0_m + self.dx_m * np.arange(self.n)
@@ -356,6 +371,15 @@ class ForceLaws:
     @property
     def law_id(self) -> int:
         return CONTACT_LAWS[self.contact]
+
+    def window(self, nodes: tuple[int, int]) -> ForceLaws:
+        """These laws with their fields cut to track nodes [i0, i1) (``Track.window``)."""
+        from dataclasses import replace
+
+        i0, i1 = nodes
+        cut = [None if f is None else np.array(f[i0:i1]) for f in (self.field_left,
+                                                                  self.field_right)]
+        return replace(self, field_left=cut[0], field_right=cut[1])
 
     def field(self, track: Track) -> np.ndarray:
         """(2, n) contact-law field on ``track``'s grid."""
