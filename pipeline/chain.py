@@ -15,6 +15,7 @@ import datetime as dt
 import hashlib
 import json
 import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,9 +91,26 @@ def _write_json(path: Path, obj: dict) -> None:
 
 
 def ingest_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
-    """Validate every CSV of the survey into ``work/validated``; quarantine to ``work/rejected``."""
+    """Validate every CSV of the survey into ``work/validated``; quarantine to ``work/rejected``.
+
+    The folder's content hash is computed meanwhile in a helper thread (hashlib releases the
+    GIL), so reading the files twice costs no extra wall time."""
+    from concurrent.futures import ThreadPoolExecutor
+
     folder = open_survey(survey_dir)
     work = Path(work_dir)
+    with ThreadPoolExecutor(1, thread_name_prefix="ingest-sha") as pool:
+        digest = pool.submit(content_sha256, folder.root)
+        files = _ingest_files(folder, work)
+        sha = digest.result()
+    if files["deflection"]["n_valid"] == 0:
+        raise SurveyError(folder.rel(folder.files["deflection"]), "no valid rows")
+    summary = {"files": files, "warnings": list(folder.warnings), "content_sha256": sha}
+    _write_json(work / "ingest.json", summary)
+    return summary
+
+
+def _ingest_files(folder: SurveyFolder, work: Path) -> dict[str, dict]:
     files = {}
     for key, (path, kind) in _file_keys(folder).items():
         safe = key.replace("/", "__")
@@ -113,16 +131,107 @@ def ingest_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
             "n_rejected": res.n_rejected,
             "warnings": list(res.warnings),
         }
-    if files["deflection"]["n_valid"] == 0:
-        raise SurveyError(folder.rel(folder.files["deflection"]), "no valid rows")
-    summary = {"files": files, "warnings": list(folder.warnings),
-               "content_sha256": content_sha256(folder.root)}
-    _write_json(work / "ingest.json", summary)
-    return summary
+    return files
 
 
 def _validated(work: Path, key: str) -> pl.DataFrame:
-    return pl.read_parquet(work / "validated" / f"{key.replace('/', '__')}.parquet")
+    return pl.read_parquet(_validated_path(work, key))
+
+
+def _validated_path(work: Path, key: str) -> Path:
+    return work / "validated" / f"{key.replace('/', '__')}.parquet"
+
+
+def _batches(path: Path, columns: list[str] | None = None,
+             reverse: bool = False) -> Iterator[pl.DataFrame]:
+    """A Parquet file a row group at a time (``reverse``: last row group first, rows
+    reversed). Row groups, not ``iter_batches``: pyarrow's batch reader keeps allocations
+    alive across batches (apache/arrow#39808), while a row group is freed once dropped.
+    Ingest and align write row groups of at most a chunk of rows, so memory stays bounded."""
+    import pyarrow.parquet as pq
+
+    pf = pq.ParquetFile(path)
+    groups = range(pf.num_row_groups)
+    for i in reversed(groups) if reverse else groups:
+        d = pl.from_arrow(pf.read_row_group(i, columns=columns))
+        yield d.reverse() if reverse else d
+
+
+ALIGN_BATCH_ROWS = 250_000  # rows per batch (and written row group) of align's outputs
+
+
+def _parquet_options(schema) -> dict:
+    """ParquetWriter options for measurement tables: zstd, byte-stream-split floats and
+    dictionaries for text only (dictionary-encoding noisy floats is slow and gains nothing;
+    byte-stream-split makes them smaller and faster to write, see docs/ingest.md)."""
+    import pyarrow as pa
+
+    floats = [f.name for f in schema if pa.types.is_floating(f.type)]
+    texts = [f.name for f in schema if pa.types.is_string(f.type)
+             or pa.types.is_large_string(f.type) or pa.types.is_string_view(f.type)]
+    return {"compression": "zstd", "use_dictionary": texts,
+            "column_encoding": dict.fromkeys(floats, "BYTE_STREAM_SPLIT")}
+
+
+def _exact_batches(groups: Iterator[pl.DataFrame], rows: int) -> Iterator[pl.DataFrame]:
+    """Row groups re-cut into batches of exactly ``rows`` rows (the last one shorter)."""
+    parts: list[pl.DataFrame] = []
+    have = 0
+    for g in groups:
+        while g.height:
+            part = g.slice(0, rows - have)
+            parts.append(part)
+            have += part.height
+            g = g.slice(part.height)
+            if have == rows:
+                yield pl.concat(parts)
+                parts, have = [], 0
+    if have:
+        yield pl.concat(parts)
+
+
+def _map_batches(src: Path, dst: Path, fn: Callable[[pl.DataFrame], pl.DataFrame]) -> None:
+    """Write ``fn(batch)`` for each batch of ``src`` (at most ``ALIGN_BATCH_ROWS``, in order)
+    to ``dst``, a row group per batch."""
+    import pyarrow.parquet as pq
+
+    writer = None
+    try:
+        for batch in _exact_batches(_batches(src), ALIGN_BATCH_ROWS):
+            table = fn(batch).to_arrow()
+            if writer is None:
+                writer = pq.ParquetWriter(dst, table.schema, **_parquet_options(table.schema))
+            writer.write_table(table.cast(writer.schema))
+    finally:
+        if writer is not None:
+            writer.close()
+    if writer is None:  # no rows: an empty file with the columns
+        fn(pl.read_parquet(src)).write_parquet(dst)
+
+
+@dataclass
+class _Span:
+    """Lowest and highest position (m) of a run and the order of its positions in the file:
+    1 ascending, -1 descending (both non-strict), 0 neither."""
+
+    lo: float = np.inf
+    hi: float = -np.inf
+    up: bool = True
+    down: bool = True
+    last: float = np.nan
+
+    def add(self, s: np.ndarray) -> None:
+        if not len(s):
+            return
+        self.lo, self.hi = min(self.lo, float(np.nanmin(s))), max(self.hi, float(np.nanmax(s)))
+        steps = np.diff(np.concatenate([[self.last], s]) if np.isfinite(self.last) else s)
+        self.up = self.up and bool(np.all(steps >= 0))
+        self.down = self.down and bool(np.all(steps <= 0))
+        self.last = float(s[-1])
+
+    @property
+    def order(self) -> int:
+        return 1 if self.up else -1 if self.down else 0
 
 
 # ------------------------------------------------------------------------------ align
@@ -166,7 +275,10 @@ def _tag_rows(run: str, tags: pl.DataFrame, fit: align.TagFit) -> pl.DataFrame:
 
 
 def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
-    """Mileposts for every run from its tags; the geometry run moved onto them."""
+    """Mileposts for every run from its tags; the geometry run moved onto them.
+
+    The deflection log and the geometry run are read and written a batch at a time
+    (``ALIGN_BATCH_ROWS``): memory does not grow with the survey's length."""
     folder = open_survey(survey_dir)
     cfg = folder.config
     work = Path(work_dir)
@@ -186,30 +298,22 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
             strict=False,
         )
     ]
-    d = _validated(work, "deflection")
-    odo = d["odometer_m"].to_numpy()
-    s_axle = fit.s_of_odometer(odo)
-    s_sensor = s_axle + cfg.sign * cfg.sensor.distance_m
-    speed = d["speed_mps"].to_numpy() * fit.speed_factor(odo)
-    aligned = d.with_columns(
-        sample=pl.int_range(pl.len(), dtype=pl.Int64),
-        s_axle_m=s_axle,
-        milepost_axle=s_axle / M_PER_MI,
-        milepost=s_sensor / M_PER_MI,
-        chainage_m=cfg.sign * (s_sensor - s_sensor[0]),
-        speed_true_mps=speed,
-        inside_tags=fit.inside(odo),
-    )
-    aligned.write_parquet(work / "aligned" / "deflection.parquet")
+    run = _AlignRun(fit, cfg.sign, cfg.sensor.distance_m,
+                    cfg.sign * (vehicle.axle_spacing_m / 2 + vehicle.l_c))
+    _map_batches(_validated_path(work, "deflection"), work / "aligned" / "deflection.parquet",
+                 run)
+    if run.s0_sensor is None:
+        raise SurveyError(folder.rel(folder.files["deflection"]), "no valid rows")
     offset = None
     if "geometry" in folder.files:
-        offset = _align_geometry(folder, work, d, s_axle, speed, vehicle)
-    for run in folder.validation + folder.passes:
-        prefix = f"{'validation' if run.kind == 'validation' else 'passes'}/{run.run_id}"
+        offset = _align_geometry(folder, work, run, vehicle)
+    for pass_run in folder.validation + folder.passes:
+        kind = "validation" if pass_run.kind == "validation" else "passes"
+        prefix = f"{kind}/{pass_run.run_id}"
         run_tags = _validated(work, f"{prefix}/tags")
-        sign = 1 if run.direction == "increasing" else -1
+        sign = 1 if pass_run.direction == "increasing" else -1
         run_ref = {**reference, **dict(zip(tags["tag_id"], tags["milepost"], strict=True))}
-        run_fit = _fit_run_tags(run_tags, sign, run_ref, folder.rel(run.files["tags"]))
+        run_fit = _fit_run_tags(run_tags, sign, run_ref, folder.rel(pass_run.files["tags"]))
         tag_tables.append(_tag_rows(prefix, run_tags, run_fit))
     pl.concat(tag_tables, how="diagonal_relaxed").write_parquet(work / "aligned" / "tags.parquet")
     pl.DataFrame(
@@ -222,7 +326,7 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
         "tags_missing": len(fit.missing),
         "tag_fit_rms_m": fit.loo_rms_m,
         "odometer_scale_error_pct": fit.scale_error_pct,
-        "km": float(abs(s_sensor[-1] - s_sensor[0]) / 1000.0),
+        "km": float(abs(run.s1_sensor - run.s0_sensor) / 1000.0),
         "notes": fit.notes,
         "geometry": offset,
     }
@@ -230,26 +334,96 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
     return summary
 
 
-def _align_geometry(folder, work, d, s_axle, speed, vehicle) -> dict:
-    cfg = folder.config
-    geo = _validated(work, "geometry")
-    if "yaw_rate_dps" not in d.columns or d["yaw_rate_dps"].null_count() == d.height:
+class _AlignRun:
+    """Batch by batch, the deflection log on mileposts: sample index, axle and sensor
+    positions, chainage from the first sample, true speed; and what the geometry alignment
+    needs of the whole run (the car body's span and order, whether any yaw rate is logged)."""
+
+    def __init__(self, fit: align.TagFit, sign: int, sensor_m: float, body_m: float) -> None:
+        self.fit, self.sign, self.sensor_m, self.body_m = fit, sign, sensor_m, body_m
+        self.n = 0
+        self.s0_sensor: float | None = None
+        self.s1_sensor = np.nan
+        self.body = _Span()
+        self.has_yaw = False
+
+    def __call__(self, d: pl.DataFrame) -> pl.DataFrame:
+        odo = d["odometer_m"].to_numpy()
+        s_axle = self.fit.s_of_odometer(odo)
+        s_sensor = s_axle + self.sign * self.sensor_m
+        if self.s0_sensor is None and d.height:
+            self.s0_sensor = s_sensor[0]
+        if d.height:
+            self.s1_sensor = s_sensor[-1]
+        speed = d["speed_mps"].to_numpy() * self.fit.speed_factor(odo)
+        out = d.with_columns(
+            sample=pl.int_range(self.n, self.n + pl.len(), dtype=pl.Int64),
+            s_axle_m=s_axle,
+            milepost_axle=s_axle / M_PER_MI,
+            milepost=s_sensor / M_PER_MI,
+            chainage_m=self.sign * (s_sensor - (self.s0_sensor or 0.0)),
+            speed_true_mps=speed,
+            inside_tags=self.fit.inside(odo),
+        )
+        self.n += d.height
+        self.body.add(s_axle - self.body_m)
+        self.has_yaw = self.has_yaw or ("yaw_rate_dps" in d.columns
+                                        and d["yaw_rate_dps"].null_count() < d.height)
+        return out
+
+    def pieces(self, path: Path) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(body position (m), signed yaw-rate curvature (1/m)) pieces of the aligned log,
+        positions ascending (the log is read backwards when they descend)."""
+        cols = ["s_axle_m", "speed_true_mps", "yaw_rate_dps"]
+        if self.body.order == 0:  # positions out of order: sort the whole run in memory
+            d = pl.read_parquet(path, columns=cols)
+            yield from _sorted_pieces(*self._curvature(d))
+            return
+        for d in _batches(path, cols, reverse=self.body.order < 0):
+            yield self._curvature(d)
+
+    def _curvature(self, d: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+        kappa = align.curvature_per_m_from_yaw(d["yaw_rate_dps"].to_numpy(),
+                                               d["speed_true_mps"].to_numpy())
+        return d["s_axle_m"].to_numpy() - self.body_m, self.sign * kappa
+
+
+def _sorted_pieces(s: np.ndarray, y: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    order = np.argsort(s)
+    yield s[order], y[order]
+
+
+def _geometry_pieces(path: Path, span: _Span) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(position (m), curvature (1/m)) pieces of the validated geometry run, ascending."""
+    def piece(g: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+        return (g["milepost"].to_numpy() * M_PER_MI,
+                align.curvature_per_m_from_degree(g["curvature_deg"].fill_null(0.0).to_numpy()))
+
+    cols = ["milepost", "curvature_deg"]
+    if span.order == 0:
+        yield from _sorted_pieces(*piece(pl.read_parquet(path, columns=cols)))
+        return
+    for g in _batches(path, cols, reverse=span.order < 0):
+        yield piece(g)
+
+
+def _align_geometry(folder, work, run: _AlignRun, vehicle) -> dict:
+    geo_path = _validated_path(work, "geometry")
+    if not run.has_yaw:
         result = None
     else:
-        body = s_axle - cfg.sign * (vehicle.axle_spacing_m / 2 + vehicle.l_c)
-        kappa = align.curvature_per_m_from_yaw(d["yaw_rate_dps"].to_numpy(), speed)
-        result = align.geometry_offset(
-            body,
-            cfg.sign * kappa,
-            geo["milepost"].to_numpy() * M_PER_MI,
-            align.curvature_per_m_from_degree(geo["curvature_deg"].fill_null(0.0).to_numpy()),
+        span = _Span()
+        for g in _batches(geo_path, ["milepost"]):
+            span.add(g["milepost"].to_numpy() * M_PER_MI)
+        result = align.geometry_offset_pieces(
+            run.pieces(work / "aligned" / "deflection.parquet"), (run.body.lo, run.body.hi),
+            _geometry_pieces(geo_path, span), (span.lo, span.hi),
             truck_centres_m=2 * vehicle.l_c,
         )
     off_m = result.offset_m if result else 0.0
     shift_mi = off_m / M_PER_MI
-    geo.with_columns(
-        milepost_geometry=pl.col("milepost"), milepost=pl.col("milepost") - shift_mi
-    ).write_parquet(work / "aligned" / "geometry.parquet")
+    _map_batches(geo_path, work / "aligned" / "geometry.parquet", lambda geo: geo.with_columns(
+        milepost_geometry=pl.col("milepost"), milepost=pl.col("milepost") - shift_mi))
     if "features" in folder.files:
         _validated(work, "features").with_columns(
             pl.col("milepost_start") - shift_mi, pl.col("milepost_end") - shift_mi
@@ -270,7 +444,8 @@ def _align_geometry(folder, work, d, s_axle, speed, vehicle) -> dict:
 
 @dataclass
 class InversionContext:
-    """What inversion-side effect hooks may read: the aligned run and survey constants."""
+    """What inversion-side effect hooks may read: the aligned run (one batch of it) and survey
+    constants. ``profiles`` caches the rail profiles across the batches of a run."""
 
     deflection: pl.DataFrame
     deflection_file: str
@@ -279,6 +454,7 @@ class InversionContext:
     distance_m: float
     axle_spacing_m: float
     has_geometry: bool
+    profiles: dict | None = None
 
     @property
     def s_axle_m(self) -> np.ndarray:
@@ -288,17 +464,30 @@ class InversionContext:
         """Aligned unloaded-rail profile of one rail: positions (m) and level (mm, up)."""
         if not self.has_geometry:
             raise SurveyError(self.work, "this effect needs a geometry run (geometry/)")
-        geo = pl.read_parquet(self.work / "aligned" / "geometry.parquet").sort("milepost")
-        col = geo[f"profile_{'left' if rail == 'L' else 'right'}_mm"]
-        col = col.fill_null(strategy="forward").fill_null(strategy="backward").fill_null(0.0)
-        return geo["milepost"].to_numpy() * M_PER_MI, col.to_numpy()
+        if self.profiles is not None and rail in self.profiles:
+            return self.profiles[rail]
+        name = f"profile_{'left' if rail == 'L' else 'right'}_mm"
+        geo = pl.read_parquet(self.work / "aligned" / "geometry.parquet",
+                              columns=["milepost", name]).sort("milepost")
+        col = geo[name].fill_null(strategy="forward").fill_null(strategy="backward")
+        out = geo["milepost"].to_numpy() * M_PER_MI, col.fill_null(0.0).to_numpy()
+        if self.profiles is not None:
+            self.profiles[rail] = out
+        return out
 
 
-INVERT_BATCH_ROWS = 1_000_000  # rows of the aligned log per batch: memory stays flat
+INVERT_BATCH_ROWS = 1_000_000  # samples per batch: the rows come out rail L, then R, per batch
+INVERT_SLICE_ROWS = 250_000  # samples read, inverted and written at a time: memory stays flat
+INVERT_COLUMNS = ["sample", "milepost", "chainage_m", "t_s", "speed_true_mps",
+                  "inside_tags"]  # what the inversion reads, with the rail's h (effects: all)
 
 
 def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOptions) -> dict:
-    """h to yr to (u, KE) per sample and rail, a batch of samples at a time (vectorised)."""
+    """h to yr to (u, KE) per sample and rail, a slice of samples at a time (vectorised).
+
+    The rows come out per batch of ``INVERT_BATCH_ROWS`` samples, rail L then R; each rail of
+    a batch is read, inverted and written ``INVERT_SLICE_ROWS`` samples at a time (what the
+    effects see), and the 10 m bins are summed slice by slice."""
     import pyarrow.parquet as pq
 
     folder = open_survey(survey_dir)
@@ -315,26 +504,34 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     content = json.loads((work / "ingest.json").read_text())["content_sha256"]
     key = processing_key(content, options)
     run_id = model_run_id(cfg.survey_id, key)
+    ids = {"survey_id": cfg.survey_id, "line_id": cfg.line_id,
+           "inversion": model["inversion"], "model_run_id": run_id}
     (work / "derived").mkdir(parents=True, exist_ok=True)
     out_path = work / "derived" / "stiffness.parquet"
     source = pq.ParquetFile(work / "aligned" / "deflection.parquet")
     schema = wh.STIFFNESS.arrow_schema()
     counts: dict[str, int] = {}
-    with pq.ParquetWriter(out_path, schema, compression="zstd") as writer:
-        for batch in source.iter_batches(batch_size=INVERT_BATCH_ROWS):
-            d = pl.from_arrow(batch)
-            ctx = InversionContext(d, folder.rel(folder.files["deflection"]), work, cfg.sign,
-                                   cfg.sensor.distance_m, vehicle.axle_spacing_m,
-                                   "geometry" in folder.files)
+    sums: list[pl.DataFrame] = []
+    profiles: dict = {}
+    n_rows = source.metadata.num_rows
+    with pq.ParquetWriter(out_path, schema, **_parquet_options(schema)) as writer:
+        for start in range(0, n_rows, INVERT_BATCH_ROWS):
+            stop = min(start + INVERT_BATCH_ROWS, n_rows)
             for rail in ("L", "R"):
-                rows = _invert_rail(d, rail, cfg, inv, effects, ctx).with_columns(
-                    survey_id=pl.lit(cfg.survey_id), line_id=pl.lit(cfg.line_id),
-                    inversion=pl.lit(model["inversion"]), model_run_id=pl.lit(run_id))
-                rows = wh.STIFFNESS.conform(rows)
-                for q, n in rows.group_by("quality").len().iter_rows():
-                    counts[q] = counts.get(q, 0) + n
-                writer.write_table(rows.to_arrow().cast(schema))
-    binned = average_bins(pl.scan_parquet(out_path), inv)
+                cols = None if effects else [*INVERT_COLUMNS, f"h_{_SIDE[rail]}_mm"]
+                for d in _row_range(source, cols, start, stop, INVERT_SLICE_ROWS):
+                    ctx = InversionContext(d, folder.rel(folder.files["deflection"]), work,
+                                           cfg.sign, cfg.sensor.distance_m,
+                                           vehicle.axle_spacing_m, "geometry" in folder.files,
+                                           profiles)
+                    rows = wh.STIFFNESS.conform(_invert_rail(d, rail, cfg, inv, effects, ctx)
+                                                .with_columns(**{k: pl.lit(v)
+                                                                 for k, v in ids.items()}))
+                    for q, n in rows.group_by("quality").len().iter_rows():
+                        counts[q] = counts.get(q, 0) + n
+                    sums.append(bin_sums(rows))
+                    writer.write_table(rows.to_arrow().cast(schema))
+    binned = average_bins(sums, inv, ids)
     wh.STIFFNESS_10M.conform(binned).write_parquet(work / "derived" / "stiffness_10m.parquet")
     summary = {"model_run_id": run_id, "key": key, "quality_counts": counts,
                "options": options.as_dict(), "model": model,
@@ -343,44 +540,81 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     return summary
 
 
+_SIDE = {"L": "left", "R": "right"}
+
+
+def _row_range(source, columns: list[str] | None, start: int, stop: int,
+               max_rows: int) -> Iterator[pl.DataFrame]:
+    """Rows ``start:stop`` of a ``pq.ParquetFile``, read a row group at a time (see
+    :func:`_batches`), in slices of at most ``max_rows``."""
+    offset = 0
+    for i in range(source.num_row_groups):
+        n = source.metadata.row_group(i).num_rows
+        lo, hi = max(start, offset), min(stop, offset + n)
+        if lo < hi:
+            group = pl.from_arrow(source.read_row_group(i, columns=columns))
+            for at in range(lo, hi, max_rows):
+                yield group.slice(at - offset, min(max_rows, hi - at))
+        offset += n
+        if offset >= stop:
+            break
+
+
 def _invert_rail(d: pl.DataFrame, rail: str, cfg, inv, effects, ctx) -> pl.DataFrame:
-    """One rail of one batch: yr (with the effects' corrections), P, then the table lookup."""
-    side = "left" if rail == "L" else "right"
+    """One rail of one slice: yr (with the effects' corrections), P, then the table lookup."""
+    side = _SIDE[rail]
     yr = cfg.sensor.H_mm - d[f"h_{side}_mm"].to_numpy().astype(float)  # null -> NaN
     P = np.full(d.height, cfg.nominal_wheel_kN)
     for effect in effects:
         yr = effect.adjust_yr_mm(ctx, rail, yr)
         P = effect.wheel_load_kN(ctx, rail, P)
     res = inv.predict(yr, P)
-    quality = np.asarray(QUALITY_NAMES, dtype=object)[res.quality]
-    quality = np.where((quality == "ok") & ~d["inside_tags"].to_numpy(), "outside_tags", quality)
+    code = np.where((res.quality == QUALITY_NAMES.index("ok")) & ~d["inside_tags"].to_numpy(),
+                    len(QUALITY_NAMES), res.quality)  # ok but extrapolated: outside_tags
     return d.select(
         "sample", "milepost", "chainage_m", "t_s", speed_mps="speed_true_mps",
         h_mm=f"h_{side}_mm",
     ).with_columns(
         rail=pl.lit(rail), yr_mm=yr, P_kN=P, u_MPa=res.u_MPa, KE_kN_per_mm=res.KE_kN_per_mm,
-        quality=pl.Series(quality.astype(str)),
+        quality=pl.Series([*QUALITY_NAMES, "outside_tags"]).gather(code),
     ).with_columns(pl.col("yr_mm", "u_MPa", "KE_kN_per_mm").fill_nan(None))
 
 
-def average_bins(stiff: pl.LazyFrame, inv, bin_m: float = 10.0) -> pl.DataFrame:
+def bin_sums(stiff: pl.DataFrame, bin_m: float = 10.0) -> pl.DataFrame:
+    """Per rail and ``bin_m`` bin (bin = floor(milepost * 1609.344 / bin_m)), over the samples
+    with a finite yr: their count and the sums of yr_mm, P_kN and KE_kN_per_mm (with KE's
+    count of values). Partial sums of some rows; :func:`average_bins` adds them up."""
+    ok = stiff.filter(pl.col("yr_mm").is_not_null() & pl.col("yr_mm").is_finite())
+    return (
+        ok.with_columns(bin=(pl.col("milepost") * M_PER_MI / bin_m).floor().cast(pl.Int64))
+        .group_by("rail", "bin")
+        .agg(
+            pl.len().cast(pl.Int64).alias("n_samples"),
+            pl.col("yr_mm").sum().alias("yr_sum"),
+            pl.col("P_kN").sum().alias("P_sum"),
+            pl.col("KE_kN_per_mm").sum().alias("KE_sum"),
+            pl.col("KE_kN_per_mm").count().cast(pl.Int64).alias("KE_n"),
+        )
+    )
+
+
+def average_bins(sums: list[pl.DataFrame], inv, ids: dict[str, str],
+                 bin_m: float = 10.0) -> pl.DataFrame:
     """Per rail, ``bin_m`` bins on a fixed milepost grid: mean yr and P, then inverted.
 
-    Bins with fewer than a quarter of their expected samples (0.25 m spacing) are dropped.
+    ``sums``: :func:`bin_sums` of all the rows (in parts); ``ids`` the run's constant columns
+    (survey_id, line_id, inversion, model_run_id). Bins with fewer than a quarter of their
+    expected samples (0.25 m spacing) are dropped.
     """
-    ok = stiff.filter(pl.col("yr_mm").is_not_null() & pl.col("yr_mm").is_finite())
-    binned = (
-        ok.with_columns(bin=(pl.col("milepost") * M_PER_MI / bin_m).floor().cast(pl.Int64))
-        .group_by("survey_id", "line_id", "rail", "bin", "inversion", "model_run_id")
-        .agg(
-            pl.len().alias("n_samples"),
-            pl.col("yr_mm").mean(),
-            pl.col("P_kN").mean(),
-            pl.col("KE_kN_per_mm").mean().alias("KE_sample_mean_kN_per_mm"),
-        )
-        .filter(pl.col("n_samples") >= bin_m / 0.25 / 4)
-        .sort("rail", "bin")
-        .collect(engine="streaming")
+    total = pl.concat(sums).group_by("rail", "bin").agg(
+        pl.col("n_samples", "yr_sum", "P_sum", "KE_sum", "KE_n").sum())
+    n = pl.col("n_samples")
+    binned = total.filter(n >= bin_m / 0.25 / 4).sort("rail", "bin").select(
+        *[pl.lit(v).alias(k) for k, v in ids.items()], "rail", "bin", "n_samples",
+        yr_mm=pl.col("yr_sum") / n,
+        P_kN=pl.col("P_sum") / n,
+        KE_sample_mean_kN_per_mm=pl.when(pl.col("KE_n") > 0)
+        .then(pl.col("KE_sum") / pl.col("KE_n")),
     )
     res = inv.predict(binned["yr_mm"].to_numpy(), binned["P_kN"].to_numpy())
     start = binned["bin"].cast(pl.Float64) * bin_m / M_PER_MI
@@ -496,12 +730,186 @@ def simulate_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     return {**prep, "parts": parts}
 
 
+# ------------------------------------------------------------------------------ compare
+
+
+COMPARE_SPACING_M = 1.0  # residuals kept about every metre of each channel
+
+
+def _vehicle_with_effects(vehicle, options: ChainOptions):
+    """A vehicle with the options' simulation effects on its parameters (c_s of the wedges)."""
+    import dataclasses
+
+    for effect in make_effects(options.effects):
+        if "simulation" in effect.acts_on and hasattr(effect, "simulation_params"):
+            sim = effect.simulation_params()
+            if "c_s" in sim:
+                vehicle = dataclasses.replace(vehicle, c_s=sim["c_s"])
+    return vehicle
+
+
+def _run_fit(folder: SurveyFolder, work: Path, run, reference: dict[str, float]):
+    prefix = f"{'validation' if run.kind == 'validation' else 'passes'}/{run.run_id}"
+    sign = 1 if run.direction == "increasing" else -1
+    fit = _fit_run_tags(_validated(work, f"{prefix}/tags"), sign, reference,
+                        folder.rel(run.files["tags"]))
+    return prefix, sign, fit
+
+
+def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_model,
+                   effects) -> list:
+    """A pass's h_left/h_right against the main run's modulus, this pass's car and load."""
+    from pipeline.lab.compare import Channel, modulus_at, predict_pass_h, sample_every
+    from pipeline.stiffness.forward import forward_yr
+
+    cfg = folder.config
+    prefix, sign, fit = _run_fit(folder, work, run, reference)
+    d = _validated(work, f"{prefix}/deflection")
+    vehicle = read_vehicle_toml(run.vehicle_toml or folder.vehicle_toml)
+    odo = d["odometer_m"].to_numpy()
+    s_axle = fit.s_of_odometer(odo)
+    keep = sample_every(s_axle, COMPARE_SPACING_M)
+    d = d[keep].with_columns(s_axle_m=s_axle[keep])
+    milepost = (s_axle[keep] + sign * cfg.sensor.distance_m) / M_PER_MI
+    forward = forward_yr(inv_model["inversion"], cfg.rail.EI_Nm2, cfg.sensor.distance_m,
+                         vehicle.axle_spacing_m, inv_model.get("y_c_mm") or 5.0)
+    ctx = InversionContext(d, folder.rel(run.files["deflection"]), work, sign,
+                           cfg.sensor.distance_m, vehicle.axle_spacing_m,
+                           "geometry" in folder.files, {})
+    P0 = run.nominal_wheel_kN or cfg.nominal_wheel_kN
+    out = []
+    for rail in ("L", "R"):
+        side = "left" if rail == "L" else "right"
+        sel = stiff.filter(pl.col("rail") == rail)
+        u = modulus_at(milepost, sel["milepost"].to_numpy(), sel["u_MPa"].to_numpy())
+        P = np.full(d.height, P0)
+        term = np.zeros(d.height)
+        for effect in effects:  # the same hooks as the main run's inversion
+            term = -effect.adjust_yr_mm(ctx, rail, -term)
+            try:
+                P = effect.wheel_load_kN(ctx, rail, P)
+            except SurveyError:
+                pass  # no load channel in this pass: its nominal load stands
+        h = d[f"h_{side}_mm"].cast(pl.Float64).fill_null(np.nan).to_numpy()
+        out.append(Channel(prefix, f"h_{side}", "mm", rail, milepost, h,
+                           predict_pass_h(u, P, cfg.sensor.H_mm, forward, term)))
+    return out
+
+
+def _validation_channels(folder: SurveyFolder, work: Path, run, reference,
+                         options: ChainOptions) -> tuple[list, list[str]]:
+    """A validation run's wheel loads against the run's car ridden over the measured KE(x)."""
+    from pipeline.lab.compare import Channel, sample_every
+    from pipeline.simulate import load_track
+    from pipeline.vehicle import laws as wheel_laws
+    from pipeline.vehicle.integrate import LOWPASS_HZ, lowpass_25hz, simulate
+    from pipeline.vehicle.model import WHEEL_NAMES, wheel_offsets_m
+
+    prefix, sign, fit = _run_fit(folder, work, run, reference)
+    track_path = work / "derived" / "track"
+    track, layout, _ = load_track(track_path, "measured")
+    if sign != layout.sign:
+        return [], [f"{prefix}: runs against the main run's direction are not compared yet"]
+    laws = wheel_laws.load_laws(track_path / "laws-measured")
+    vehicle = _vehicle_with_effects(read_vehicle_toml(run.vehicle_toml), options)
+    wl = _validated(work, f"{prefix}/wheel_loads")
+    odo = wl["odometer_m"].to_numpy()
+    x = layout.sign * (fit.s_of_odometer(odo) - layout.s0_m)
+    v = wl["speed_mps"].to_numpy() * fit.speed_factor(odo)
+    off = wheel_offsets_m(vehicle)
+    lo = max(float(x.min()), track.x0_m + off[-1] + 1.0)
+    hi = min(float(x.max()), track.x0_m + track.dx_m * (track.n - 1) - 1.0)
+    if not hi > lo + 100.0:
+        return [], [f"{prefix}: overlaps the surveyed track by less than 100 m"]
+    stride = max(1, x.size // 20000)  # the speed profile, not every sample
+    sim = simulate(vehicle, track, (x[::stride], v[::stride]), lo, hi, laws=laws,
+                   lowpass_hz=LOWPASS_HZ)
+    t = wl["t_s"].to_numpy()
+    dt_s = float(np.median(np.diff(t)))
+    # past the start transient (the simulation starts at rest at lo), inside the track
+    inside = (x >= lo + sim["info"]["overlap_m"]) & (x <= hi)
+    idx = np.flatnonzero(inside)
+    idx = idx[sample_every(x[idx], COMPARE_SPACING_M)]
+    out = []
+    for i, name in enumerate(WHEEL_NAMES):
+        col = wl[f"Q_{name}_kN"].cast(pl.Float64).fill_null(np.nan).to_numpy()
+        measured = lowpass_25hz(np.nan_to_num(col, nan=float(np.nanmean(col))), dt_s)
+        measured[~np.isfinite(col)] = np.nan
+        predicted = np.interp(x[idx], sim["x_m"], sim["Q_N"][i] / 1e3)
+        out.append(Channel(prefix, f"Q_{name}", "kN", name[-1],
+                           layout.milepost(x[idx] - off[i]), measured[idx], predicted))
+    return out, []
+
+
+def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOptions) -> dict:
+    """Model against every extra measurement of the survey (``pipeline.lab.compare``): the
+    residuals and this compare's model run (effects, parameters, RMSE per channel)."""
+    from pipeline.lab.compare import residual_frame, rmse_by_channel, rmse_json, worst_stretches
+
+    folder = open_survey(survey_dir)
+    cfg = folder.config
+    work = Path(work_dir)
+    inv = json.loads((work / "invert.json").read_text())
+    run_id = model_run_id(cfg.survey_id, inv["key"], "cmp")
+    effects = [e for e in make_effects(options.effects) if "inversion" in e.acts_on]
+    reference = {**_tag_reference(folder, work),
+                 **dict(_validated(work, "tags").select("tag_id", "milepost").iter_rows())}
+    channels, notes = [], []
+    if folder.passes:
+        stiff = pl.read_parquet(work / "derived" / "stiffness.parquet",
+                                columns=["rail", "milepost", "u_MPa"])
+        for run in folder.passes:
+            channels += _pass_channels(folder, work, run, reference, stiff, inv["model"],
+                                       effects)
+        del stiff
+    if folder.validation and (work / "derived" / "track" / "meta.json").exists():
+        for run in folder.validation:
+            found, why = _validation_channels(folder, work, run, reference, options)
+            channels += found
+            notes += why
+    res = residual_frame(channels)
+    rmse = rmse_by_channel(res)
+    ids = {"survey_id": cfg.survey_id, "line_id": cfg.line_id, "model_run_id": run_id}
+    wh.RESIDUALS.conform(res.with_columns(**{k: pl.lit(v) for k, v in ids.items()})
+                         ).write_parquet(work / "derived" / "residuals.parquet")
+    summary = {
+        "model_run_id": run_id, "processing_key": inv["key"],
+        "effects": [e.as_dict() for e in make_effects(options.effects)],
+        "options": options.as_dict(), "rmse": rmse_json(rmse),
+        "rmse_table": rmse.to_dicts(), "worst": worst_stretches(res).to_dicts(),
+        "notes": notes, "created_at": dt.datetime.now(dt.UTC).isoformat(),
+    }
+    _write_json(work / "compare.json", summary)
+    return summary
+
+
+def compare_history(work: Path, survey_id: str, line_id: str) -> list[dict]:
+    """``model_runs`` rows of every compare made of this survey in this warehouse: each set
+    of options has its own work folder beside ``work`` (``<warehouse>/_work/<survey>/<key>``),
+    so the rows of earlier effect sets stay published (the report's error staircase)."""
+    rows = []
+    for path in sorted(work.parent.glob("*/compare.json")):
+        c = json.loads(path.read_text())
+        if not c.get("model_run_id", "").startswith(f"{survey_id}-"):
+            continue
+        rows.append({
+            "model_run_id": c["model_run_id"], "survey_id": survey_id, "line_id": line_id,
+            "kind": "compare", "processing_key": c["processing_key"],
+            "effects": [e["name"] for e in c["effects"]],
+            "params": json.dumps({"options": c["options"], "effects": c["effects"]}),
+            "rmse": json.dumps(c["rmse"]), "created_at": dt.datetime.fromisoformat(
+                c["created_at"]),
+        })
+    return rows
+
+
 # ------------------------------------------------------------------------------ anomalies
 
 
 def anomalies_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOptions) -> dict:
-    """Flag soft track and transitions (stiffness) and load anomalies (each simulated batch
-    pair, constant and measured, together: memory stays flat with survey length)."""
+    """Flag soft track and transitions (the per-sample stiffness streamed in slices) and load
+    anomalies (each simulated batch pair, constant and measured, together): memory stays flat
+    with survey length."""
     from pipeline.anomalies import load_anomalies, load_thresholds, stiffness_anomalies
 
     folder = open_survey(survey_dir)
@@ -510,19 +918,15 @@ def anomalies_step(survey_dir: str | Path, work_dir: str | Path, options: ChainO
     thresholds = load_thresholds()
     feat_path = work / "aligned" / "features.parquet"
     features = pl.read_parquet(feat_path) if feat_path.exists() else None
-    stiff = pl.read_parquet(work / "derived" / "stiffness.parquet",
-                            columns=["survey_id", "line_id", "rail", "milepost", "u_MPa",
-                                     "KE_kN_per_mm", "yr_mm", "quality"])
     binned = pl.read_parquet(work / "derived" / "stiffness_10m.parquet")
-    parts = [stiffness_anomalies(stiff, features, thresholds, model_run_id=inv["model_run_id"],
-                                 binned=binned)]
-    del stiff
+    parts = [stiffness_anomalies(work / "derived" / "stiffness.parquet", features, thresholds,
+                                 model_run_id=inv["model_run_id"], binned=binned)]
     sim_id = model_run_id(folder.config.survey_id, inv["key"], "sim")
     loads = work / "derived" / "wheel_loads"
     for measured in sorted(loads.glob("measured-*.parquet")):
         pair = [measured, loads / measured.name.replace("measured", "constant")]
-        wl = pl.read_parquet([p for p in pair if p.exists()])
-        parts.append(load_anomalies(wl, features, thresholds, model_run_id=sim_id))
+        parts.append(load_anomalies([p for p in pair if p.exists()], features, thresholds,
+                                    model_run_id=sim_id))
     found = wh.ANOMALIES.conform(pl.concat(parts)).sort("milepost_start")
     found.write_parquet(work / "derived" / "anomalies.parquet")
     summary = {"counts": dict(found.group_by("kind").len().iter_rows())}
@@ -596,9 +1000,12 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
                                   "effects": [e.as_dict() for e in sim_effects]}),
             "rmse": None, "created_at": now,
         })
+    for run in runs:
+        run["processing_key"] = inv["key"]
+    runs += compare_history(work, cfg.survey_id, cfg.line_id)
     tables["model_runs"] = wh.MODEL_RUNS.conform(pl.DataFrame(runs))
     paths = {name: str(work / "derived" / f"{name}.parquet")
-             for name in ("stiffness", "stiffness_10m", "anomalies")
+             for name in ("stiffness", "stiffness_10m", "anomalies", "residuals")
              if (work / "derived" / f"{name}.parquet").exists()}
     parts = sorted((work / "derived" / "wheel_loads").glob("*.parquet"))
     if parts:  # published as parts: nothing is concatenated or copied
@@ -633,6 +1040,7 @@ class SurveyChain:
         invert_step(survey_dir, work_dir, self.options)
         if self.simulate:
             simulate_step(survey_dir, work_dir, self.options)
+        compare_step(survey_dir, work_dir, self.options)
         anomalies_step(survey_dir, work_dir, self.options)
         staged = assemble_step(survey_dir, work_dir, self.options)
         staged["publication"] = publish(

@@ -180,6 +180,8 @@ MODEL_RUNS = Table(
         _SID,
         _LID,
         Column("kind", dtype="str", description="inversion | simulation | compare"),
+        Column("processing_key", dtype="str", nullable=True,
+               description="hash of the survey's content and the chain options of the run"),
         Column("effects", dtype="list_str", description="effects switched on"),
         Column("params", dtype="str", description="parameters, JSON"),
         Column("rmse", dtype="str", nullable=True, description="RMSE per channel, JSON"),
@@ -237,8 +239,30 @@ ANOMALIES = Table(
     ),
 )
 
+RESIDUALS = Table(
+    "residuals",
+    partition_by=PARTS,
+    description="Model against measurement (`trackstiff compare`): every measured channel of "
+    "the survey's extra passes and validation runs beside the main run's model prediction, "
+    "sampled about every metre, for the survey's current model run.",
+    columns=(
+        _SID,
+        _LID,
+        _RUN,
+        Column("source", dtype="str",
+               description="validation/<run_id> (wheel loads) or passes/<pass_id> (h)"),
+        Column("channel", dtype="str", description="Q_1L .. Q_4R, or h_left / h_right"),
+        Column("unit", dtype="str", description="unit of measured, predicted and residual"),
+        Column("rail", dtype="str", allowed=("L", "R"), description="rail of the channel"),
+        Column("milepost", unit="mi", description="position of the wheel or sensor"),
+        Column("measured", description="measurement (loads 25 Hz low-passed), in `unit`"),
+        Column("predicted", description="model prediction, in `unit`"),
+        Column("residual", description="measured - predicted, in `unit`"),
+    ),
+)
+
 WAREHOUSE_TABLES = {
     t.name: t
     for t in (SURVEYS, STIFFNESS, STIFFNESS_10M, REJECTED, TAG_FIT, GEOMETRY_ALIGNED,
-              FEATURES_ALIGNED, MODEL_RUNS, WHEEL_LOADS, ANOMALIES)
+              FEATURES_ALIGNED, MODEL_RUNS, WHEEL_LOADS, ANOMALIES, RESIDUALS)
 }

@@ -153,7 +153,13 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from pipeline.report import STEPS, ReportOptions, build_report, write_report
 
+    if not 30 <= args.dpi <= 600:
+        raise TrackstiffError(f"--dpi {args.dpi}: choose 30 to 600")
+    if args.worst < 0:
+        raise TrackstiffError(f"--worst {args.worst}: must be 0 or more")
     out = args.output or Path(f"report-{args.survey_id}.html")
+    if not out.parent.is_dir():  # before the work, not after it
+        raise TrackstiffError(f"{out}: folder {out.parent} does not exist")
     options = ReportOptions(n_worst=args.worst, seed_figures=not args.no_seed_figures,
                             dpi=args.dpi)
     with tqdm(total=len(STEPS), desc="report", unit="section", disable=args.quiet) as bar:

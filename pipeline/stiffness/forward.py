@@ -1,0 +1,58 @@
+"""Forward relation of the inversion models: foundation modulus and wheel load to the relative
+deflection ``yr`` the sensor sees (the direction opposite to ``invert``), for predicting other
+passes from the main run's modulus (``pipeline.lab.compare``).
+
+Winkler: the closed form (``winkler.two_wheel``). Cubic: direct finite-difference solves of the
+two-wheel beam (``cubic.two_wheel``) on a grid of moduli at each distinct load, splined in
+log u (the relation is smooth and monotone there; 160 nodes over 0.5-500 MPa put the spline
+within 1e-5 mm of a direct solve, far below the sensor's 0.15 mm noise).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from pipeline.stiffness import cubic, winkler
+
+U_GRID_MPA = np.geomspace(0.5, 500.0, 160)
+MAX_LOADS = 24  # distinct loads tabulated exactly; more are spread on a grid of this size
+
+
+def forward_yr(inversion: str, EI_Nm2: float, distance_m: float, axle_spacing_m: float,
+               y_c_mm: float = 5.0) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``f(u_MPa, P_kN) -> yr_mm`` (arrays of one shape) for ``inversion`` "winkler" or
+    "cubic" (``u_MPa`` is u1 for the cubic model, as the inversion returns it)."""
+    if inversion == "winkler":
+        def winkler_yr(u_MPa: np.ndarray, P_kN: np.ndarray) -> np.ndarray:
+            return winkler.two_wheel(u_MPa, P_kN, EI_Nm2, distance_m, axle_spacing_m)[0]
+
+        return winkler_yr
+    if inversion != "cubic":
+        raise ValueError(f"unknown inversion {inversion!r}")
+
+    def cubic_yr(u_MPa: np.ndarray, P_kN: np.ndarray) -> np.ndarray:
+        u, P = np.broadcast_arrays(np.asarray(u_MPa, float), np.asarray(P_kN, float))
+        loads = np.unique(P)
+        if loads.size > MAX_LOADS:
+            loads = np.linspace(loads[0], loads[-1], MAX_LOADS)
+        lu = np.log(U_GRID_MPA)
+        table = np.stack([
+            cubic.two_wheel(U_GRID_MPA, p, EI_Nm2, distance_m, axle_spacing_m, y_c_mm)[0]
+            for p in loads
+        ])  # (loads, u)
+        at_u = CubicSpline(lu, table, axis=1)(np.log(np.clip(u, U_GRID_MPA[0],
+                                                                U_GRID_MPA[-1])))
+        if loads.size == 1:
+            return at_u[0].reshape(u.shape)
+        # linear in P between the tabulated loads (yr is nearly proportional to P)
+        j = np.clip(np.searchsorted(loads, P) - 1, 0, loads.size - 2)
+        w = (P - loads[j]) / (loads[j + 1] - loads[j])
+        flat = np.arange(u.size)
+        lo = at_u.reshape(loads.size, -1)[j.ravel(), flat].reshape(u.shape)
+        hi = at_u.reshape(loads.size, -1)[j.ravel() + 1, flat].reshape(u.shape)
+        return lo + w * (hi - lo)
+
+    return cubic_yr

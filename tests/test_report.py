@@ -1,0 +1,245 @@
+"""``trackstiff report``: one self-contained HTML page per published survey.
+
+A 3 km synthetic survey (seed 15: a bridge, a road crossing, a switch, an unlisted soft spot)
+goes through SurveyChain (with the simulation) into a fresh warehouse, as test_chain.py does;
+the report is made through the CLI. What a reader relies on is checked against the warehouse
+itself, queried here with plain SQL (not through the report's own loaders):
+
+- one file that opens offline: no script, no stylesheet link, images only as inline PNG data,
+  links only to anchors of the page;
+- every section is there, its images decode as PNGs of a readable size;
+- the anomalies table holds exactly the survey's rows of the ``anomalies`` view, worst first;
+- the wheel-load peaks equal the maxima taken directly from the ``wheel_loads`` view;
+- without the survey's source folder the seed section falls back to the reference figures;
+- an unknown survey id ends with exit status 2 and one line naming it.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import shutil
+from collections import Counter
+from html.parser import HTMLParser
+from pathlib import Path
+
+import duckdb
+import polars as pl
+import pytest
+from PIL import Image
+
+from pipeline.chain import SurveyChain
+from pipeline.report import sections as rs
+from pipeline.survey import M_PER_MI
+from pipeline.synth import synth_survey
+from trackstiff.cli import main
+
+SURVEY = "SYN-15-clean"
+SECTIONS = ("survey", "stiffness", "anomalies", "wheel-loads", "seed-figures")
+WITH_FIGURES = ("stiffness", "wheel-loads", "seed-figures")
+PNG_PREFIX = "data:image/png;base64,"
+
+
+class Page(HTMLParser):
+    """Every tag's attributes, images and tables by enclosing section, table cells by table."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tags: list[tuple[str, dict]] = []
+        self.section: str | None = None
+        self.images: dict[str, list[str]] = {}
+        self.tables: dict[str, list[list[str]]] = {}
+        self.table: str | None = None
+        self.cell: list[str] | None = None
+        self.in_body = False
+        self.ids: set[str] = set()
+        self.sources: dict[str, str] = {}
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.tags.append((tag, a))
+        if "id" in a:
+            self.ids.add(a["id"])
+        if tag == "section":
+            self.section = a.get("id")
+        if tag == "div" and "data-source" in a:
+            self.sources[self.section] = a["data-source"]
+        if tag == "img":
+            self.images.setdefault(self.section, []).append(a.get("src", ""))
+        if tag == "table":
+            self.table = a.get("id")
+            self.tables.setdefault(self.table, [])
+        if tag == "tbody":
+            self.in_body = True
+        if tag == "tr" and self.in_body:
+            self.tables[self.table].append([])
+        if tag == "td":
+            self.cell = []
+
+    def handle_endtag(self, tag):
+        if tag == "td" and self.cell is not None:
+            self.tables[self.table][-1].append("".join(self.cell).strip())
+            self.cell = None
+        if tag == "tbody":
+            self.in_body = False
+        if tag == "section":
+            self.section = None
+
+    def handle_data(self, data):
+        if self.cell is not None:
+            self.cell.append(data)
+
+
+def _parse(path: Path) -> Page:
+    page = Page()
+    page.feed(path.read_text(encoding="utf-8"))
+    return page
+
+
+def _sql(wh: Path, q: str, params: list | None = None) -> list[tuple]:
+    con = duckdb.connect(str(wh / "trackstiff.duckdb"), read_only=True)
+    try:
+        return con.sql(q, params=params).fetchall()
+    finally:
+        con.close()
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> dict:
+    tmp = tmp_path_factory.mktemp("report")
+    folder = synth_survey(tmp / "in", km=3.0, seed=15, passes=False)
+    SurveyChain().run(folder, tmp / "work", tmp / "wh")
+    out = tmp / "report.html"
+    assert main(["report", SURVEY, "--warehouse", str(tmp / "wh"), "-o", str(out),
+                 "--quiet"]) == 0
+    return {"wh": tmp / "wh", "html": out, "page": _parse(out), "folder": folder, "tmp": tmp}
+
+
+def test_report_is_one_self_contained_html_file(built):
+    text = built["html"].read_text(encoding="utf-8")
+    page = built["page"]
+    assert text.startswith("<!DOCTYPE html>") and text.count("<html") == 1
+    names = {tag for tag, _ in page.tags}
+    assert not names & {"script", "link", "iframe", "object", "embed", "base"}
+    srcs = [a["src"] for _, a in page.tags if "src" in a]
+    assert srcs and all(s.startswith(PNG_PREFIX) for s in srcs)
+    hrefs = [a["href"] for _, a in page.tags if "href" in a]
+    assert hrefs and all(h.startswith("#") and h[1:] in page.ids for h in hrefs)
+    # nothing anywhere points off the page (CSS url(), @import, a stray address)
+    assert "http://" not in text and "https://" not in text and "url(" not in text
+
+
+def test_every_section_is_present_and_its_images_are_pngs(built):
+    page = built["page"]
+    assert set(SECTIONS) <= page.ids
+    for sid in WITH_FIGURES:
+        assert page.images.get(sid), f"section {sid} has no figure"
+        for src in page.images[sid]:
+            data = base64.b64decode(src[len(PNG_PREFIX):], validate=True)
+            img = Image.open(io.BytesIO(data))
+            assert img.format == "PNG"
+            img.load()  # decodes every pixel: a truncated PNG raises here
+            assert img.width >= 800 and img.height >= 300  # readable, not a thumbnail
+    runs = {r for (r,) in _sql(built["wh"], "select model_run_id from model_runs where "
+                               "survey_id = $1", [SURVEY])}
+    assert {c[0] for c in page.tables["model-runs-table"]} == runs and len(runs) == 2
+    # this survey's own seed figures (its source folder is at hand): one per listed switch
+    # close-up and road crossing (a single switch: no pair figure)
+    assert page.sources["seed-figures"] == "survey"
+    kinds = Counter(k for (k,) in _sql(built["wh"], "select kind from features where "
+                                       "survey_id = $1", [SURVEY]))
+    assert kinds["switch"] == 1 and kinds["road_crossing"] == 1
+    assert len(page.images["seed-figures"]) == 2
+
+
+def test_anomalies_table_lists_exactly_the_view_rows_worst_first(built):
+    rows = _sql(built["wh"], "select kind, severity, rail, milepost_start, milepost_end, value, "
+                "threshold, unit, feature from anomalies where survey_id = $1", [SURVEY])
+    assert len(rows) >= 5  # the survey has stretches to list (bridge, crossing, soft spot)
+    expected = Counter((k, s, r, f"{a:.4f}", f"{b:.4f}", f"{v:.3f}", f"{t:.3f}", u, f or "")
+                       for k, s, r, a, b, v, t, u, f in rows)
+    table = built["page"].tables["anomalies-table"]
+    # columns: # kind severity rail start end length value threshold unit past feature dist
+    shown = Counter((c[1], c[2], c[3], c[4], c[5], c[7], c[8], c[9], c[11]) for c in table)
+    assert shown == expected
+    order = {"high": 0, "medium": 1, "low": 2}
+    ranks = [order[c[2]] for c in table]
+    assert ranks == sorted(ranks)
+    assert [int(c[0]) for c in table] == list(range(1, len(table) + 1))
+
+
+def test_wheel_load_peaks_equal_the_view(built):
+    """Peaks over each shown anomaly +- 20 m, straight from the view. Measured and constant
+    runs share one milepost grid, so Q(measured) - Q(constant) is a join; the table rounds to
+    0.1 kN, hence the 0.05 kN tolerance."""
+    table = built["page"].tables["wheel-loads-table"]
+    assert 1 <= len(table) <= 3 and table[0][0] == "1"  # the worst anomaly is always shown
+    pad = 20.0 / M_PER_MI
+    for c in table:
+        lo, hi, wheel = float(c[3]) - pad, float(c[4]) + pad, c[6]
+        (dq_c, dq_m, share), = _sql(built["wh"], """
+            select max(abs(k.Q_kN - k.Q_static_kN)), max(abs(m.Q_kN - m.Q_static_kN)),
+                   max(abs(m.Q_kN - k.Q_kN))
+            from wheel_loads m join wheel_loads k using (survey_id, model_run_id, wheel,
+                                                         milepost)
+            where m.survey_id = $1 and m.wheel = $2 and m.stiffness_case = 'measured'
+              and k.stiffness_case = 'constant' and m.milepost between $3 and $4""",
+                                    [SURVEY, wheel, lo, hi])
+        # the table's mileposts are rounded to 1e-4 mi (0.16 m): peaks sit well inside
+        assert float(c[7]) == pytest.approx(dq_c, abs=0.05)
+        assert float(c[8]) == pytest.approx(dq_m, abs=0.05)
+        assert float(c[9]) == pytest.approx(share, abs=0.05)
+        assert share > 0.0  # the measured KE(x) changes the load where the stiffness jumps
+
+
+def test_seed_section_falls_back_without_the_source_folder(built):
+    folder = built["folder"]
+    moved = folder.with_name(folder.name + "-moved")
+    out = built["tmp"] / "no-source.html"
+    shutil.move(folder, moved)
+    try:
+        assert main(["report", SURVEY, "--warehouse", str(built["wh"]), "-o", str(out),
+                     "--quiet", "--worst", "1"]) == 0
+    finally:
+        shutil.move(moved, folder)
+    page = _parse(out)
+    assert page.sources["seed-figures"] == "reference"
+    assert "not on this survey" in out.read_text(encoding="utf-8")
+    assert len(page.tables["wheel-loads-table"]) == 1
+
+
+def test_unknown_survey_exits_2_with_one_line_naming_it(built, capsys):
+    out = built["tmp"] / "nope.html"
+    assert main(["report", "NO-SUCH-SURVEY", "--warehouse", str(built["wh"]), "-o", str(out),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "'NO-SUCH-SURVEY'" in err and SURVEY in err
+    assert not out.exists()
+
+
+def test_anomalies_are_ranked_by_severity_then_distance_past_the_threshold():
+    """Lower-is-worse kinds count threshold / value: 8 MPa against 14 is 1.75 x, a 4.0 ratio
+    against 1.5 is 2.67 x; a wheel at or below zero load is infinitely past."""
+    df = pl.DataFrame({
+        "kind": ["soft_track", "stiffness_transition", "soft_track", "wheel_unloading"],
+        "severity": ["high", "high", "low", "high"],
+        "rail": ["L", "both", "R", "L"],
+        "milepost_start": [1.0, 2.0, 3.0, 4.0], "milepost_end": [1.1, 2.001, 3.1, 4.0001],
+        "value": [8.0, 4.0, 13.0, -2.0], "threshold": [14.0, 1.5, 14.0, 15.9],
+    })
+    ranked = rs.rank_anomalies(df)
+    assert ranked["milepost_start"].to_list() == [4.0, 2.0, 1.0, 3.0]
+    assert ranked["past_threshold"].to_list() == pytest.approx(
+        [float("inf"), 4.0 / 1.5, 14.0 / 8.0, 14.0 / 13.0])
+    picked = rs.worst_windows(df, 2)
+    assert [w["rank"] for w in picked] == [1, 2] and picked[1]["wheel"] == "1L"
+
+
+def test_free_text_is_escaped():
+    df = pl.DataFrame({
+        "kind": ["stiffness_transition"], "severity": ["high"], "rail": ["R"],
+        "milepost_start": [1.0], "milepost_end": [1.001], "value": [3.5], "threshold": [1.5],
+        "unit": ["ratio"], "feature": ["switch <b>SW&1</b>"], "feature_distance_m": [0.0],
+    })
+    body = rs.anomalies_section(df).body
+    assert "<b>" not in body and "switch &lt;b&gt;SW&amp;1&lt;/b&gt;" in body
