@@ -88,6 +88,11 @@ def simulate_batch_task(survey_dir: str, work_dir: str, key: str, options: dict,
                                      case, index)
 
 
+@_step("compare")
+def compare_task(survey_dir: str, work_dir: str, key: str, options: dict) -> dict:
+    return chain.compare_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)))
+
+
 @_step("anomalies")
 def anomalies_task(survey_dir: str, work_dir: str, key: str, options: dict) -> dict:
     return chain.anomalies_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)))
@@ -160,6 +165,10 @@ def process_survey(
                 _check(future.state)
             logger.info("%s: simulated %.1f km x 2 cases in %d batches", sid, prep["km"],
                         len(futures))
+        cmp = _check(compare_task(survey_dir, work, key, opts, return_state=True))
+        if cmp["rmse"]:
+            logger.info("%s: compared %d channels (RMSE %s)", sid, len(cmp["rmse"]),
+                        ", ".join(f"{k} {v:.3g}" for k, v in list(cmp["rmse"].items())[:4]))
         found = _check(anomalies_task(survey_dir, work, key, opts, return_state=True))
         logger.info("%s: anomalies %s", sid, found["counts"] or "none")
         staged = _check(assemble_task(survey_dir, work, key, opts, return_state=True))

@@ -157,7 +157,7 @@ def _batches(path: Path, columns: list[str] | None = None,
         yield d.reverse() if reverse else d
 
 
-ALIGN_BATCH_ROWS = 250_000  # rows per batch (and written row group) of align's outputs
+ALIGN_BATCH_ROWS = 125_000  # rows per batch (and written row group) of align's outputs
 
 
 def _parquet_options(schema) -> dict:
@@ -191,17 +191,25 @@ def _exact_batches(groups: Iterator[pl.DataFrame], rows: int) -> Iterator[pl.Dat
 
 
 def _map_batches(src: Path, dst: Path, fn: Callable[[pl.DataFrame], pl.DataFrame]) -> None:
-    """Write ``fn(batch)`` for each batch of ``src`` (at most ``ALIGN_BATCH_ROWS``, in order)
-    to ``dst``, a row group per batch."""
+    """Write ``fn(batch)`` for each batch of ``src`` (``ALIGN_BATCH_ROWS`` rows, in order) to
+    ``dst``, a row group per batch. The previous batch is written in a helper thread while
+    ``fn`` runs (pyarrow releases the GIL while it encodes and compresses)."""
     import pyarrow.parquet as pq
 
+    from pipeline.ingest._pipe import Background
+
     writer = None
+
+    def write(table) -> None:
+        nonlocal writer
+        if writer is None:
+            writer = pq.ParquetWriter(dst, table.schema, **_parquet_options(table.schema))
+        writer.write_table(table.cast(writer.schema))
+
     try:
-        for batch in _exact_batches(_batches(src), ALIGN_BATCH_ROWS):
-            table = fn(batch).to_arrow()
-            if writer is None:
-                writer = pq.ParquetWriter(dst, table.schema, **_parquet_options(table.schema))
-            writer.write_table(table.cast(writer.schema))
+        with Background() as behind:
+            for batch in _exact_batches(_batches(src), ALIGN_BATCH_ROWS):
+                behind.submit(write, fn(batch).to_arrow())
     finally:
         if writer is not None:
             writer.close()
@@ -869,6 +877,18 @@ def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpt
             notes += why
     res = residual_frame(channels)
     rmse = rmse_by_channel(res)
+    worst = worst_stretches(res)
+    feat_path = work / "aligned" / "features.parquet"
+    if worst.height and feat_path.exists():
+        from pipeline.anomalies import load_thresholds, nearest_feature
+
+        th = load_thresholds()
+        label, dist = nearest_feature(worst["milepost_start"].to_numpy(),
+                                      worst["milepost_end"].to_numpy(),
+                                      pl.read_parquet(feat_path), reach_m=th.feature.reach.value,
+                                      tie_m=th.feature.tie.value)
+        worst = worst.with_columns(feature=pl.Series(list(label), dtype=pl.String),
+                                   feature_distance_m=pl.Series(dist).fill_nan(None))
     ids = {"survey_id": cfg.survey_id, "line_id": cfg.line_id, "model_run_id": run_id}
     wh.RESIDUALS.conform(res.with_columns(**{k: pl.lit(v) for k, v in ids.items()})
                          ).write_parquet(work / "derived" / "residuals.parquet")
@@ -876,7 +896,7 @@ def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpt
         "model_run_id": run_id, "processing_key": inv["key"],
         "effects": [e.as_dict() for e in make_effects(options.effects)],
         "options": options.as_dict(), "rmse": rmse_json(rmse),
-        "rmse_table": rmse.to_dicts(), "worst": worst_stretches(res).to_dicts(),
+        "rmse_table": rmse.to_dicts(), "worst": worst.to_dicts(),
         "notes": notes, "created_at": dt.datetime.now(dt.UTC).isoformat(),
     }
     _write_json(work / "compare.json", summary)

@@ -148,6 +148,65 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _published(warehouse: Path, survey_id: str) -> dict:
+    """The survey's manifest entry, or one line naming what is published."""
+    from pipeline.warehouse import read_manifest
+
+    surveys = read_manifest(warehouse)["surveys"]
+    if survey_id not in surveys:
+        known = ", ".join(sorted(surveys)[:10]) or "none"
+        raise TrackstiffError(f"survey {survey_id!r} is not published in {warehouse} "
+                              f"(published: {known})")
+    return surveys[survey_id]
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Re-run the survey (cached steps skip) with the effects asked for, then print the model
+    against every measurement: RMSE per channel, the worst 100 m stretches, the history."""
+    import json
+
+    from flows.survey import process_survey
+
+    entry = _published(args.warehouse, args.survey_id)
+    source = Path(entry["source_dir"])
+    if not (source / "survey.toml").exists():
+        raise TrackstiffError(f"{source}: the survey's folder is gone (published from there)")
+    work_root = args.warehouse.resolve() / "_work" / args.survey_id
+    last = work_root / entry["key"][:16] / "invert.json"
+    options = json.loads(last.read_text())["options"] if last.exists() else {}
+    effects = (_effects(args.effects) if args.effects is not None
+               else list(options.get("effects", [])))
+    inversion = args.inversion or options.get("inversion", "winkler")
+    state = process_survey(str(source), str(args.warehouse), inversion, effects,
+                           return_state=True)
+    if state.is_failed():
+        print(f"trackstiff: {state.message}", file=sys.stderr)
+        return EXIT_FAILED
+    res = state.result()
+    cmp = json.loads((work_root / res["key"][:16] / "compare.json").read_text())
+    _print_compare(cmp, effects)
+    return 0
+
+
+def _print_compare(cmp: dict, effects: list[str]) -> None:
+    import polars as pl
+
+    _say(f"{cmp['model_run_id']}: effects {', '.join(effects) or 'none (baseline)'}")
+    if not cmp["rmse_table"]:
+        _say("no extra measurements to compare with (no passes/ or validation/ runs)")
+        return
+    with pl.Config(tbl_rows=60, tbl_hide_dataframe_shape=True, float_precision=3,
+                   tbl_width_chars=120, fmt_str_lengths=40):
+        _say("RMSE per channel (measured - predicted):")
+        print(pl.DataFrame(cmp["rmse_table"]))
+        worst = pl.DataFrame(cmp["worst"])
+        if worst.height:
+            _say("Worst 100 m stretches (RMS of the residual over the channel's RMSE):")
+            print(worst.select(pl.exclude("feature_distance_m")))
+    for note in cmp["notes"]:
+        _say(f"note: {note}")
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -245,6 +304,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     _warehouse_arg(p)
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("compare", help="the model against every measurement of a survey")
+    p.add_argument("survey_id")
+    _warehouse_arg(p)
+    p.add_argument("--effects", default=None,
+                   help="comma-separated effects (default: those of its last publication)")
+    p.add_argument("--inversion", choices=("winkler", "cubic"), default=None)
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("report", help="a self-contained HTML report of one published survey")
     p.add_argument("survey_id")

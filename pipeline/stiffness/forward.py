@@ -13,12 +13,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, RectBivariateSpline
 
 from pipeline.stiffness import cubic, winkler
 
 U_GRID_MPA = np.geomspace(0.5, 500.0, 160)
-MAX_LOADS = 24  # distinct loads tabulated exactly; more are spread on a grid of this size
+MAX_LOADS = 24  # loads tabulated when P varies (up to 3 distinct loads are tabulated exactly)
 
 
 def forward_yr(inversion: str, EI_Nm2: float, distance_m: float, axle_spacing_m: float,
@@ -36,23 +36,21 @@ def forward_yr(inversion: str, EI_Nm2: float, distance_m: float, axle_spacing_m:
     def cubic_yr(u_MPa: np.ndarray, P_kN: np.ndarray) -> np.ndarray:
         u, P = np.broadcast_arrays(np.asarray(u_MPa, float), np.asarray(P_kN, float))
         loads = np.unique(P)
-        if loads.size > MAX_LOADS:
+        if loads.size >= 4:  # a grid of loads over the range (bicubic below)
             loads = np.linspace(loads[0], loads[-1], MAX_LOADS)
         lu = np.log(U_GRID_MPA)
         table = np.stack([
             cubic.two_wheel(U_GRID_MPA, p, EI_Nm2, distance_m, axle_spacing_m, y_c_mm)[0]
             for p in loads
         ])  # (loads, u)
-        at_u = CubicSpline(lu, table, axis=1)(np.log(np.clip(u, U_GRID_MPA[0],
-                                                                U_GRID_MPA[-1])))
-        if loads.size == 1:
-            return at_u[0].reshape(u.shape)
-        # linear in P between the tabulated loads (yr is nearly proportional to P)
-        j = np.clip(np.searchsorted(loads, P) - 1, 0, loads.size - 2)
-        w = (P - loads[j]) / (loads[j + 1] - loads[j])
-        flat = np.arange(u.size)
-        lo = at_u.reshape(loads.size, -1)[j.ravel(), flat].reshape(u.shape)
-        hi = at_u.reshape(loads.size, -1)[j.ravel() + 1, flat].reshape(u.shape)
-        return lo + w * (hi - lo)
+        x = np.log(np.clip(u, U_GRID_MPA[0], U_GRID_MPA[-1]))
+        if loads.size < 4:  # each load tabulated exactly: a spline in u per load
+            out = np.empty(u.shape)
+            for j, p in enumerate(loads):
+                at = P == p
+                out[at] = CubicSpline(lu, table[j])(x[at])
+            return out
+        # many loads: a bicubic spline in (P, log u); yr is smooth in both
+        return RectBivariateSpline(loads, lu, table, kx=3, ky=3).ev(P, x)
 
     return cubic_yr

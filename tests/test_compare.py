@@ -1,0 +1,121 @@
+"""The model lab's compare: the main run's model predicts the survey's other measurements.
+
+Truth here is the synthetic generator's (pipeline.synth: its own beam basins and its own
+DOP853 ride), never the code under test; tolerances are derived from the generator's noise.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+
+from pipeline.chain import SurveyChain
+from pipeline.stiffness.forward import forward_yr
+from pipeline.stiffness.invert import make_inversion
+from pipeline.survey import RailConfig
+from pipeline.synth import synth_survey
+from trackstiff.cli import main
+
+EI = RailConfig().EI_Nm2  # N m^2, the default rail of survey.toml
+NOISE_MM = 0.15  # synth's sensor noise (1 sigma)
+
+
+@pytest.mark.parametrize("model", ["winkler", "cubic"])
+def test_forward_relation_inverts_back(model):
+    """forward_yr is the exact inverse of the inversion the main run used: a pass at the main
+    run's own load would predict the main run's h. 1e-4 relative in u is far below what the
+    0.15 mm noise leaves (about 10 % of u at 3 mm of yr)."""
+    inv = make_inversion(model, EI, 1.22, 1.778, **({"y_c_mm": 5.0} if model == "cubic" else {}))
+    u = np.geomspace(5.0, 150.0, 25)
+    P = np.linspace(60.0, 200.0, 25)
+    yr = forward_yr(model, EI, 1.22, 1.778, 5.0)(u, P)
+    back = inv.fit().predict(yr, P).u_MPa
+    np.testing.assert_allclose(back, u, rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """A 4 km survey with a pass (lighter car) and an instrumented car, clean and with the
+    rail profile hidden, compared with and without the rail_profile effect."""
+    tmp = tmp_path_factory.mktemp("lab")
+    out = {}
+    for hidden in (None, "rail_profile"):
+        folder = synth_survey(tmp / "in", km=4.0, seed=3, validation=True, hidden=hidden,
+                              survey_id=f"LAB-{hidden or 'clean'}")
+        for effects in ((), ("rail_profile",)):
+            if hidden is None and effects:
+                continue
+            work = tmp / "work" / f"{hidden}-{len(effects)}"
+            SurveyChain(effects=effects).run(folder, work, tmp / "wh")
+            out[(hidden, effects)] = json.loads((work / "compare.json").read_text())
+    out["warehouse"] = tmp / "wh"
+    return out
+
+
+def _rmse(cmp: dict, channel: str) -> float:
+    return float(np.mean([r["rmse"] for r in cmp["rmse_table"] if r["channel"] == channel]))
+
+
+def test_clean_survey_is_predicted_to_its_noise(lab):
+    cmp = lab[(None, ())]
+    channels = {r["channel"] for r in cmp["rmse_table"]}
+    assert {"h_left", "h_right", "Q_1L", "Q_4R"} <= channels
+    # pass h: its own noise plus the main run's, mapped through yr ~ P (pass 100 of 159 kN)
+    floor = NOISE_MM * np.sqrt(1.0 + (100.0 / 159.0) ** 2)
+    for ch in ("h_left", "h_right"):
+        assert _rmse(cmp, ch) < 1.2 * floor, (ch, _rmse(cmp, ch), floor)
+    # loads: 1.5 kN noise at 500 Hz, 25 Hz filtered, plus the stiffness noise: well under the
+    # 8-10 kN the loads vary by
+    for r in cmp["rmse_table"]:
+        if r["unit"] == "kN":
+            assert r["rmse"] < 1.5 and r["rmse"] < 0.15 * r["measured_sd"], r
+
+
+def test_missing_rail_profile_shows_and_adding_it_cuts_the_error(lab):
+    without, with_ = lab[("rail_profile", ())], lab[("rail_profile", ("rail_profile",))]
+    for ch in ("h_left", "Q_1L", "Q_2R"):
+        assert _rmse(without, ch) > 2.0 * _rmse(with_, ch), ch
+        assert _rmse(with_, ch) < 1.25 * _rmse(lab[(None, ())], ch), ch
+
+
+def test_warehouse_keeps_every_compare_and_the_current_residuals(lab):
+    from pipeline.warehouse import connect_readonly
+
+    con = connect_readonly(lab["warehouse"])
+    runs = con.sql("select effects, rmse from model_runs where kind = 'compare' and "
+                   "survey_id = 'LAB-rail_profile' order by len(effects)").fetchall()
+    assert [r[0] for r in runs] == [[], ["rail_profile"]]  # the staircase's two steps
+    rmse = [json.loads(r[1]) for r in runs]
+    assert all(a[k] > b[k] for a, b in zip(rmse[:1], rmse[1:], strict=True) for k in a
+               if k.endswith("h_left"))
+    n = con.sql("select count(*) from residuals where survey_id = 'LAB-rail_profile'"
+                ).fetchall()[0][0]
+    current = lab[("rail_profile", ("rail_profile",))]
+    assert n == sum(r["n"] for r in current["rmse_table"])
+    got = con.sql("select channel, sqrt(avg(residual * residual)) from residuals where "
+                  "survey_id = 'LAB-rail_profile' and source like 'passes/%' group by 1"
+                  ).pl()
+    for ch, value in got.iter_rows():
+        assert value == pytest.approx(_rmse(current, ch), rel=1e-9)
+
+
+def test_compare_of_an_unpublished_survey_is_one_line(tmp_path, capsys):
+    assert main(["compare", "NOPE", "--warehouse", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "NOPE" in err[0]
+
+
+def test_worst_stretches_rank_a_local_misfit_first():
+    from pipeline.lab.compare import Channel, residual_frame, worst_stretches
+
+    rng = np.random.default_rng(0)
+    mp = np.arange(0.0, 3000.0, 1.0) / 1609.344
+    res = rng.normal(0.0, 0.15, mp.size)
+    res[1200:1260] += 1.0  # a 60 m misfit inside the 1200-1300 m window
+    ch = Channel("passes/P1", "h_left", "mm", "L", mp, res, np.zeros(mp.size))
+    worst = worst_stretches(residual_frame([ch]), n=3)
+    assert worst["milepost_start"][0] * 1609.344 == pytest.approx(1200.0)
+    assert pl.Series(worst["ratio"]).is_sorted(descending=True)
