@@ -114,7 +114,8 @@ def publish_task(warehouse: str, staged: dict) -> str:
 
 
 def _opts(options: dict) -> dict:
-    return {**options, "effects": tuple(options.get("effects", ()))}
+    return {**options, "effects": tuple(options.get("effects", ())),
+            "effect_modules": tuple(options.get("effect_modules", ()))}
 
 
 def _check(state: Any) -> Any:
@@ -136,11 +137,14 @@ def process_survey(
     effects: list[str] | None = None,
     force: bool = False,
     simulate: bool = True,
+    effect_modules: list[str] | None = None,
 ) -> dict:
-    """Ingest, align, invert and publish one survey folder; skip it if already published."""
+    """Ingest, align, invert and publish one survey folder; skip it if already published.
+    ``effect_modules``: user effects (``.py`` files or dotted module names) to load."""
     logger = get_run_logger()
     try:
-        options = chain.ChainOptions(inversion=inversion, effects=tuple(effects or ()))
+        options = chain.ChainOptions(inversion=inversion, effects=tuple(effects or ()),
+                                     effect_modules=tuple(effect_modules or ()))
         folder = open_survey(survey_dir)
         sid = folder.config.survey_id
         key = chain.processing_key(content_sha256(folder.root), options)

@@ -52,20 +52,32 @@ class ChainOptions:
     inversion: str = "winkler"
     effects: tuple[str, ...] = ()
     y_c_mm: float = 5.0
+    effect_modules: tuple[str, ...] = ()  # user effects: module files or dotted names
 
     def __post_init__(self) -> None:
         if self.inversion not in INVERSIONS:
             raise SurveyError("--inversion", f"{self.inversion!r}: choose winkler or cubic")
-        make_effects(self.effects)  # unknown names or bad parameters fail here, in one line
+        object.__setattr__(self, "effects", tuple(self.effects))
+        object.__setattr__(self, "effect_modules", tuple(self.effect_modules))
+        self.make_effects()  # unknown names or bad parameters fail here, in one line
+
+    def make_effects(self) -> list:
+        """The effects of these options (user modules loaded first)."""
+        return make_effects(self.effects, self.effect_modules)
 
     def as_dict(self) -> dict:
         return {"inversion": self.inversion, "effects": sorted(self.effects),
-                "y_c_mm": self.y_c_mm}
+                "y_c_mm": self.y_c_mm, "effect_modules": list(self.effect_modules)}
 
 
 def processing_key(content_sha: str, options: ChainOptions) -> str:
-    """What a publication depends on: the folder's content, the options and the code version."""
-    blob = json.dumps([content_sha, options.as_dict(), pipeline.__version__], sort_keys=True)
+    """What a publication depends on: the folder's content, the options (with the content of
+    any user effect module, so editing one re-runs what it touches) and the code version."""
+    from pipeline.effects.registry import module_sha256
+
+    modules = [module_sha256(m) for m in options.effect_modules]
+    blob = json.dumps([content_sha, options.as_dict(), modules, pipeline.__version__],
+                      sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -502,7 +514,7 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     cfg = folder.config
     work = Path(work_dir)
     vehicle = read_vehicle_toml(folder.vehicle_toml)
-    effects = [e for e in make_effects(options.effects) if "inversion" in e.acts_on]
+    effects = [e for e in options.make_effects() if "inversion" in e.acts_on]
     model = {"inversion": options.inversion, "y_c_mm": options.y_c_mm}
     for effect in effects:
         model.update(effect.inversion_params())
@@ -649,7 +661,7 @@ def simulation_setup(folder: SurveyFolder, options: ChainOptions):
 
     vehicle = read_vehicle_toml(folder.vehicle_toml)
     laws: dict = {}
-    for effect in make_effects(options.effects):
+    for effect in options.make_effects():
         if "simulation" not in effect.acts_on or not hasattr(effect, "simulation_params"):
             continue
         sim = effect.simulation_params()
@@ -682,7 +694,7 @@ def simulate_prepare_step(survey_dir: str | Path, work_dir: str | Path,
     constant_KE = float(stiff["KE_kN_per_mm"].drop_nulls().median())
     vehicle, laws = simulation_setup(folder, options)
     # Spring laws with track fields (cubic_foundation, void) replace the linear law per case.
-    cases = wheel_laws.case_laws(make_effects(options.effects), stiff, track, constant_KE, layout,
+    cases = wheel_laws.case_laws(options.make_effects(), stiff, track, constant_KE, layout,
                                  EI_Nm2=folder.config.rail.EI_Nm2,
                                  axle_spacing_m=vehicle.axle_spacing_m, base_laws=laws,
                                  trackstiff=folder.config.trackstiff,
@@ -748,7 +760,7 @@ def _vehicle_with_effects(vehicle, options: ChainOptions):
     """A vehicle with the options' simulation effects on its parameters (c_s of the wedges)."""
     import dataclasses
 
-    for effect in make_effects(options.effects):
+    for effect in options.make_effects():
         if "simulation" in effect.acts_on and hasattr(effect, "simulation_params"):
             sim = effect.simulation_params()
             if "c_s" in sim:
@@ -859,7 +871,7 @@ def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpt
     work = Path(work_dir)
     inv = json.loads((work / "invert.json").read_text())
     run_id = model_run_id(cfg.survey_id, inv["key"], "cmp")
-    effects = [e for e in make_effects(options.effects) if "inversion" in e.acts_on]
+    effects = [e for e in options.make_effects() if "inversion" in e.acts_on]
     reference = {**_tag_reference(folder, work),
                  **dict(_validated(work, "tags").select("tag_id", "milepost").iter_rows())}
     channels, notes = [], []
@@ -894,7 +906,7 @@ def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpt
                          ).write_parquet(work / "derived" / "residuals.parquet")
     summary = {
         "model_run_id": run_id, "processing_key": inv["key"],
-        "effects": [e.as_dict() for e in make_effects(options.effects)],
+        "effects": [e.as_dict() for e in options.make_effects()],
         "options": options.as_dict(), "rmse": rmse_json(rmse),
         "rmse_table": rmse.to_dicts(), "worst": worst.to_dicts(),
         "notes": notes, "created_at": dt.datetime.now(dt.UTC).isoformat(),
@@ -938,9 +950,12 @@ def anomalies_step(survey_dir: str | Path, work_dir: str | Path, options: ChainO
     thresholds = load_thresholds()
     feat_path = work / "aligned" / "features.parquet"
     features = pl.read_parquet(feat_path) if feat_path.exists() else None
-    binned = pl.read_parquet(work / "derived" / "stiffness_10m.parquet")
+    binned = pl.read_parquet(work / "derived" / "stiffness_10m.parquet",  # what soft track needs
+                             columns=["survey_id", "line_id", "rail", "milepost_start",
+                                      "u_MPa", "yr_mm"])
     parts = [stiffness_anomalies(work / "derived" / "stiffness.parquet", features, thresholds,
                                  model_run_id=inv["model_run_id"], binned=binned)]
+    del binned
     sim_id = model_run_id(folder.config.survey_id, inv["key"], "sim")
     loads = work / "derived" / "wheel_loads"
     for measured in sorted(loads.glob("measured-*.parquet")):
@@ -1010,7 +1025,7 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     prep_path = work / "simulate_prepare.json"
     if prep_path.exists():
         prep = json.loads(prep_path.read_text())
-        sim_effects = [e for e in make_effects(options.effects) if "simulation" in e.acts_on]
+        sim_effects = [e for e in options.make_effects() if "simulation" in e.acts_on]
         runs.append({
             "model_run_id": model_run_id(cfg.survey_id, inv["key"], "sim"),
             "survey_id": cfg.survey_id, "line_id": cfg.line_id, "kind": "simulation",

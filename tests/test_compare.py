@@ -102,7 +102,7 @@ def test_warehouse_keeps_every_compare_and_the_current_residuals(lab):
         assert value == pytest.approx(_rmse(current, ch), rel=1e-9)
 
 
-def test_compare_of_an_unpublished_survey_is_one_line(tmp_path, capsys):
+def test_compare_of_an_unpublished_survey_is_one_line(tmp_path, capsys):  # no flow runs
     assert main(["compare", "NOPE", "--warehouse", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "NOPE" in err[0]

@@ -32,6 +32,12 @@ def _effects(value: str | None) -> list[str]:
     return [e.strip() for e in value.split(",") if e.strip()] if value else []
 
 
+def _modules(values: list[str] | None) -> list[str]:
+    """``--effects-module`` values: files made absolute (flow tasks may run elsewhere)."""
+    return [str(Path(v).resolve()) if v.endswith(".py") or Path(v).exists() else v
+            for v in values or []]
+
+
 def _say(msg: str) -> None:
     print(msg, flush=True)
 
@@ -42,7 +48,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
     state = process_survey(str(args.survey_dir), str(args.warehouse), args.inversion,
-                           _effects(args.effects), force=args.force, return_state=True)
+                           _effects(args.effects), force=args.force,
+                           effect_modules=_modules(args.effects_module), return_state=True)
     if state.is_failed():
         print(f"trackstiff: {state.message}", file=sys.stderr)
         return EXIT_FAILED
@@ -176,9 +183,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     options = json.loads(last.read_text())["options"] if last.exists() else {}
     effects = (_effects(args.effects) if args.effects is not None
                else list(options.get("effects", [])))
+    modules = _modules(args.effects_module) or list(options.get("effect_modules", []))
     inversion = args.inversion or options.get("inversion", "winkler")
     state = process_survey(str(source), str(args.warehouse), inversion, effects,
-                           return_state=True)
+                           effect_modules=modules, return_state=True)
     if state.is_failed():
         print(f"trackstiff: {state.message}", file=sys.stderr)
         return EXIT_FAILED
@@ -267,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--effects", default=None, help="comma-separated effect names")
     p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler")
     p.add_argument("--force", action="store_true", help="re-run even if unchanged")
+    p.add_argument("--effects-module", action="append", metavar="MODULE",
+                   help="a .py file or dotted module defining your own effects (repeatable)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("nightly", help="every new or changed survey folder of INBOX")
@@ -311,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--effects", default=None,
                    help="comma-separated effects (default: those of its last publication)")
     p.add_argument("--inversion", choices=("winkler", "cubic"), default=None)
+    p.add_argument("--effects-module", action="append", metavar="MODULE",
+                   help="a .py file or dotted module defining your own effects (repeatable)")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("report", help="a self-contained HTML report of one published survey")

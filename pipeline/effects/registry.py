@@ -17,10 +17,14 @@ Hooks (all optional; the default is the identity / baseline behaviour):
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import importlib.util
 import re
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 from pipeline.errors import TrackstiffError
@@ -106,12 +110,45 @@ def available() -> dict[str, type[Effect]]:
     return dict(sorted(_REGISTRY.items()))
 
 
+def _module_file(path: str) -> Path | None:
+    p = Path(path)
+    return p.resolve() if p.suffix == ".py" or p.exists() else None
+
+
 def load_module(path: str) -> None:
-    """Import a user's module (dotted name) whose classes register themselves."""
+    """Import a user's effects module, a ``.py`` file or a dotted name, whose classes register
+    themselves with :func:`register`. Loading the same module again is a no-op."""
+    file = _module_file(path)
     try:
-        importlib.import_module(path)
-    except ImportError as exc:
-        raise TrackstiffError(f"effects module {path!r} cannot be imported: {exc}") from None
+        if file is None:
+            importlib.import_module(path)
+            return
+        if not file.is_file():
+            raise TrackstiffError(f"effects module {path}: no such file")
+        name = "trackstiff_user_effects_" + hashlib.sha256(str(file).encode()).hexdigest()[:12]
+        if name in sys.modules:
+            return
+        spec = importlib.util.spec_from_file_location(name, file)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        try:
+            spec.loader.exec_module(module)
+        except Exception:
+            del sys.modules[name]
+            raise
+    except TrackstiffError:
+        raise
+    except Exception as exc:  # a user's code: report it in one line, whatever it raised
+        raise TrackstiffError(f"effects module {path!r} cannot be imported: "
+                              f"{type(exc).__name__}: {exc}") from None
+
+
+def module_sha256(path: str) -> str:
+    """Content hash of a user effects module (file), or its dotted name when not a file."""
+    file = _module_file(path)
+    if file is None or not file.is_file():
+        return path
+    return hashlib.sha256(file.read_bytes()).hexdigest()
 
 
 def parse_spec(spec: str) -> tuple[str, dict[str, float]]:
