@@ -7,6 +7,7 @@ reference rides (dynamic_load, the validation run) dominate: about 10 s of the f
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 import warnings
@@ -24,7 +25,14 @@ from pipeline.synth import deflection as dfl
 from pipeline.synth import loads as ld
 from pipeline.synth.generate import build_track
 from pipeline.synth.hidden import ACTS_ON, simulation_laws
-from pipeline.vehicle.model import WHEEL_NAMES, Model, Track, rhs, static_equilibrium
+from pipeline.vehicle.model import (
+    WHEEL_NAMES,
+    ForceLaws,
+    Model,
+    Track,
+    rhs,
+    static_equilibrium,
+)
 from pipeline.vehicle.params import hopper286k, read_vehicle_toml
 from schemas.raw import DEFLECTION, FEATURES, GEOMETRY, TAGS, WHEEL_LOADS
 
@@ -373,9 +381,20 @@ def test_parse_hidden():
                 "void=g"):
         with pytest.raises(ValueError):
             parse_hidden(bad)
-    assert set(HIDDEN_EFFECTS) == {"dynamic_load", "cubic_foundation", "void", "rail_profile"}
+    assert parse_hidden("cubic_foundation=y_c=inf") == ("cubic_foundation", {"y_c": np.inf})
+    assert parse_hidden("friction_wedge=mu_w=0.1,c_s=0") == ("friction_wedge",
+                                                             {"mu_w": 0.1, "c_s": 0.0})
+    for bad in ("track_damping=n=-1", "friction_wedge=mu_w=2", "track_damping=mu_w=0.1"):
+        with pytest.raises(ValueError):
+            parse_hidden(bad)
+    assert set(HIDDEN_EFFECTS) == {"dynamic_load", "cubic_foundation", "void", "rail_profile",
+                                   "track_damping", "friction_wedge"}
     assert set(ACTS_ON) == set(HIDDEN_EFFECTS)  # every effect is dispatched somewhere
-    assert all(simulation_laws(h, {}) is None for h in HIDDEN_EFFECTS)  # baseline rides only
+    # the rides carry exactly the effects physics.md gives a simulation side
+    sim = {h for h in HIDDEN_EFFECTS if "simulation" in ACTS_ON[h]}
+    assert sim == {"cubic_foundation", "void", "track_damping", "friction_wedge"}
+    params = {"y_c": 4.0, "alpha": 0.2, "n": 1.0, "c_t0": 6e4, "mu_w": 0.1, "c_s": 0.0}
+    assert {h for h in HIDDEN_EFFECTS if simulation_laws(h, params) is not None} == sim
 
 
 def _dh(cases, hidden, key):
@@ -524,8 +543,51 @@ def test_compiled_rhs_is_model_rhs():
         y[38] = rng.uniform(-40.0, 130.0)
         ref = rhs(0.0, y, model)
         np.testing.assert_allclose(f(0.0, y), ref, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ld.wheel_loads_N(car, tr, sp, y[:, None]),
+                                   model.wheel_loads(y[:, None]), rtol=1e-12, atol=1e-6)
         lost += int((model.wheel_loads(y[:, None]) == 0).sum())
     assert lost > 50  # the max(0, .) branch was exercised
+
+
+@pytest.mark.parametrize("law", ["track_damping", "friction_wedge", "void"])
+def test_compiled_hidden_laws_are_model_rhs(law):
+    """The synth's simulation-side laws (loads.RideLaws, written from physics.md section 3)
+    against model.rhs with the equivalent ForceLaws (the vehicle package's numpy route; the
+    cubic law differs by construction: ours is tabulated from direct solves, checked in
+    tests/test_synth_hidden.py). 1e-12 relative: the same formulas, different code."""
+    rng = np.random.default_rng(5)
+    tr = _random_track(rng)
+    xs = np.arange(-30.0, 120.0, 1.0)
+    sp = (xs, 20.0 + 3.0 * np.sin(xs / 7.0))
+    car = hopper286k()
+    if law == "track_damping":
+        ours, theirs = ld.RideLaws(c_t0_Ns_per_m=9e4, c_t_exponent=1.3), dict(
+            c_t0_Ns_per_m=9e4, c_t_exponent=1.3)
+    elif law == "friction_wedge":
+        ours, theirs = ld.RideLaws(mu_w=0.1, c_s_Ns_per_m=5e3), dict(mu_w=0.1)
+        car_m = dataclasses.replace(car, c_s=5e3)
+    else:
+        gap = np.zeros((2, tr.n))
+        gap[:, (tr.x_m > 20.0) & (tr.x_m < 30.0)] = [[2e-3], [1e-3]]
+        # + 0.1 um everywhere: model.spring_force takes a zero gap for a void when y < 0 (the
+        # wheel lifted), the kernels and physics.md ("over intervals") do not; off that edge
+        # case the laws are the same
+        gap = ld.smooth_stiffness(gap, tr.dx_m, 1.0) + 1e-7
+        ours = ld.RideLaws(contact="void", alpha=0.3, field=gap)
+        theirs = dict(contact="void", alpha=0.3, field_left=gap[0], field_right=gap[1])
+    model = Model(car_m if law == "friction_wedge" else car, tr, sp, ForceLaws(**theirs))
+    f = ld.deriv(car, tr, sp, ours)
+    q0 = model.static_state(25.0)
+    np.testing.assert_allclose(ld.static_state(car, tr, ours, 25.0, sp), q0, atol=1e-12)
+    for _ in range(200):
+        y = q0.copy()
+        y[:19] += 1e-3 * rng.standard_normal(19)
+        y[11:19] += 1.5e-3 * rng.standard_normal(8)  # around the gaps of the void
+        y[19:38] = 0.05 * rng.standard_normal(19)
+        y[38] = rng.uniform(0.0, 60.0)
+        np.testing.assert_allclose(f(0.0, y), rhs(0.0, y, model), rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ld.wheel_loads_N(car, tr, sp, y[:, None], ours),
+                                   model.wheel_loads(y[:, None]), rtol=1e-12, atol=1e-6)
 
 
 def test_travel_time_and_reversed_track():

@@ -20,7 +20,14 @@ from pipeline.synth import deflection as dfl
 from pipeline.synth import fields, odometer, profile, truth
 from pipeline.synth import loads as ld
 from pipeline.synth import writer as wr
-from pipeline.synth.hidden import ACTS_ON, acts_on, resolve_params, simulation_laws
+from pipeline.synth.hidden import (
+    ACTS_ON,
+    acts_on,
+    json_params,
+    resolve_params,
+    simulation_laws,
+    simulation_only,
+)
 from pipeline.vehicle.model import WHEEL_NAMES
 from pipeline.vehicle.model import Track as VehicleTrack
 from pipeline.vehicle.params import G_MPS2, VehicleParams, hopper286k
@@ -161,15 +168,18 @@ def _stage(progress: Callable | None, stage: str) -> Callable[[float], None] | N
 def write_run(folder: Path, plan: odometer.RunPlan, track: Track, basin: Basin, P_kN: float,
               sensor: SensorConfig, vehicle: VehicleParams, hidden: str | None, seed: int,
               streams: tuple[str, str, str], gz: bool, progress: Callable | None, stage: str,
-              vtrack: VehicleTrack | None = None, load_channels: bool = False
-              ) -> tuple[dict, dict]:
+              vtrack: VehicleTrack | None = None, load_channels: bool = False,
+              laws: ld.RideLaws | None = None) -> tuple[dict, dict]:
     """Write one run's deflection.csv in chunks; returns its truth summary (mapping) and its
     ``runs`` record.
 
     ``streams``: names of the noise, dropout and load-channel noise random streams of this
     run. ``vtrack``: the truth track as vehicle input (``loads.fine_track``), needed when the
-    hidden effect acts on the load. ``load_channels``: also write ``load_left_kN`` and
-    ``load_right_kN``, the load h was made with plus N(0, LOAD_NOISE_KN).
+    hidden effect acts on the load or the rides. ``load_channels``: also write
+    ``load_left_kN`` and ``load_right_kN``, the load h was made with plus N(0,
+    LOAD_NOISE_KN); under a simulation-side hidden effect (``laws``, ``loads.ride_laws``:
+    the rides' force laws) the measuring wheel's actual load from the run's ride with those
+    laws instead (h keeps the nominal load: that is dynamic_load's effect, not this one's).
     """
     n = plan.n_samples()
     a, d, sign = vehicle.axle_spacing_m, sensor.distance_m, plan.sign
@@ -178,14 +188,21 @@ def write_run(folder: Path, plan: odometer.RunPlan, track: Track, basin: Basin, 
     rng = _rng(seed, streams[0])
     drops = _dropouts(_rng(seed, streams[1]), n)
     rng_load = _rng(seed, streams[2]) if load_channels else None
-    loads = None
+    loads = None  # the load h is made with (None: P_kN)
+    logged = None  # the load the load channels log (None: the load h is made with)
     run_rec: dict = {"n_samples": n}
-    if acts_on(hidden, "load"):  # dynamic_load: the measuring wheel's actual load
-        loads = np.vstack(ld.wheel_load_history(
+    if acts_on(hidden, "load") or (load_channels and laws is not None):
+        ridden = np.vstack(ld.wheel_load_history(
             plan.sample_s_m(0, n), vtrack, (plan.tau_m, plan.v_mps), plan.s_first_m, vehicle,
-            plan.direction, progress=_stage(progress, f"{stage}_loads")))
-        run_rec["P_left_kN"] = truth.rounded(loads[0], 3)
-        run_rec["P_right_kN"] = truth.rounded(loads[1], 3)
+            plan.direction, progress=_stage(progress, f"{stage}_loads"), laws=laws))
+        if acts_on(hidden, "load"):  # dynamic_load: the measuring wheel's actual load
+            loads = ridden
+            run_rec["P_left_kN"] = truth.rounded(loads[0], 3)
+            run_rec["P_right_kN"] = truth.rounded(loads[1], 3)
+        else:  # the load channels carry the simulation-side effect
+            logged = ridden
+            run_rec["actual_load_left_kN"] = truth.rounded(logged[0], 3)
+            run_rec["actual_load_right_kN"] = truth.rounded(logged[1], 3)
     decimals = {"t_s": 5, "odometer_m": 4, "speed_mps": 4, "h_left_mm": 4, "h_right_mm": 4,
                 "load_left_kN": 3, "load_right_kN": 3, "yaw_rate_dps": 5}
     n_drop = np.zeros(2, dtype=np.int64)
@@ -215,7 +232,7 @@ def write_run(folder: Path, plan: odometer.RunPlan, track: Track, basin: Basin, 
                     "speed_mps": v * plan.odo_rate(s),
                     "h_left_mm": h[0], "h_right_mm": h[1]}  # NaN is written empty
             if rng_load is not None:
-                q = (np.broadcast_to(P, h.shape)
+                q = (np.broadcast_to(P if logged is None else logged[:, k0:k1], h.shape)
                      + LOAD_NOISE_KN * rng_load.standard_normal(h.shape))
                 cols["load_left_kN"], cols["load_right_kN"] = q[0], q[1]
             cols["yaw_rate_dps"] = yaw
@@ -235,6 +252,9 @@ def write_run(folder: Path, plan: odometer.RunPlan, track: Track, basin: Basin, 
         **({} if loads is None else {"load_mean_kN": float(loads.mean()),
                                      "load_min_kN": float(loads.min()),
                                      "load_max_kN": float(loads.max())}),
+        **({} if logged is None else {"actual_load_mean_kN": float(logged.mean()),
+                                      "actual_load_min_kN": float(logged.min()),
+                                      "actual_load_max_kN": float(logged.max())}),
         "n_dropouts_left": int(n_drop[0]), "n_dropouts_right": int(n_drop[1]),
     }, {**run_rec, "load_channels": bool(load_channels)}
 
@@ -256,19 +276,21 @@ def plan_validation(seed: int, run_id: str, direction: str, length_m: float, km:
 
 def write_validation(folder: Path, plan: odometer.RunPlan, tags: list[dict],
                      vtrack: VehicleTrack, car: VehicleParams, milepost0: float, date: dt.date,
-                     seed: int, gz: bool, progress: Callable | None) -> tuple[dict, dict]:
+                     seed: int, gz: bool, progress: Callable | None,
+                     laws: ld.RideLaws | None = None) -> tuple[dict, dict]:
     """validation/<run_id>/: run.toml, vehicle.toml, wheel_loads.csv (500 Hz), tags.csv.
 
-    The loads are the reference ride of ``car`` over ``vtrack`` at the plan's true speed,
-    plus N(0, LOAD_NOISE_KN) per wheel and sample. Returns the truth's mapping and runs
-    records of the run.
+    The loads are the reference ride of ``car`` over ``vtrack`` at the plan's true speed with
+    the force laws ``laws`` (a simulation-side hidden effect; None: the baseline), plus
+    N(0, LOAD_NOISE_KN) per wheel and sample. vehicle.toml is ``car`` as written (the
+    hidden effect is not in it). Returns the truth's mapping and runs records of the run.
     """
     folder.mkdir(parents=True)
     n = int(np.floor(plan.t_s[-1] / VALIDATION_DT_S + 1e-9)) + 1
     t = VALIDATION_DT_S * np.arange(n)
     s = plan.s_at_time(t)
     res = ld.run_loads(car, vtrack, s, plan.sign, plan.s_first_m, (plan.tau_m, plan.v_mps),
-                       progress=_stage(progress, "validation"))
+                       progress=_stage(progress, "validation"), laws=laws)
     Q_kN = res.Q_N * 1e-3
     rng = _rng(seed, "validation_noise")
     cols = {f"Q_{w}_kN": 3 for w in WHEEL_NAMES}
@@ -308,7 +330,8 @@ def write_validation(folder: Path, plan: odometer.RunPlan, tags: list[dict],
         "simulation": {
             "route": "pipeline.synth.loads: scipy DOP853 stepped to every input kink",
             "rtol": ld.RTOL, "atol_m": ld.ATOL_M, "atol_mps": ld.ATOL_MPS,
-            "force_laws": "baseline", "KE": "two-wheel Winkler KE of the fine-grid u, "
+            "force_laws": "baseline" if laws is None else laws.describe(),
+            "KE": "two-wheel Winkler KE of the fine-grid u, "
             f"smoothed with smooth_stiffness over {ld.SMOOTH_M:g} m",
             "start": f"at rest in static equilibrium {ld.LEAD_M:g} m before the first sample",
             "nfev": res.nfev, "steps": res.n_steps},
@@ -375,6 +398,35 @@ def _grid_block(track: Track, basin: Basin, P_kN: float, hidden: str | None) -> 
     return block
 
 
+def acted_on(hidden: str | None, laws: ld.RideLaws | None, validation: bool,
+             load_channels: bool, passes: bool) -> list[str]:
+    """What the hidden effect changed in the folder (the truth's ``hidden_effect.acted_on``)."""
+    out = []
+    if acts_on(hidden, "basin") or acts_on(hidden, "h_term") or acts_on(hidden, "load"):
+        out.append("h of the deflection runs" + (" (yr basin)" if acts_on(hidden, "basin")
+                                                 else ""))
+    if acts_on(hidden, "load") and load_channels:
+        out.append("load channels (the actual load)")
+    if laws is not None:
+        if validation:
+            out.append("validation wheel_loads.csv (the instrumented car's ride)")
+        if load_channels:
+            out.append("load channels of the deflection run" + (" and the pass" if passes
+                                                                 else "")
+                       + " (the measuring wheel's ride)")
+    return out
+
+
+def _hidden_record(hidden: str | None, params: dict, laws: ld.RideLaws | None,
+                   validation_forced: bool, changed: list[str]) -> dict:
+    rec = {"name": hidden, "in_catalogue": True, "params": json_params(params),
+           "acts_on": sorted(ACTS_ON[hidden]) if hidden else [], "acted_on": changed}
+    if laws is not None:
+        rec["force_laws"] = laws.describe()
+        rec["validation_forced"] = validation_forced
+    return rec
+
+
 def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
                  hidden: str | None = None, hidden_params: dict | None = None,
                  noise_mm: float = 0.15, survey_id: str | None = None,
@@ -395,9 +447,12 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
     ``deflection``, ``pass``, ``validation``, ``geometry``, ``truth``, ``done``; fraction
     0-1 within a stage). ``overwrite`` replaces an existing survey folder of that id.
     ``validation`` writes an instrumented-car run (validation/<id>-V1/, the reference ride,
-    about 4 s of CPU per km: asked for, not default). ``load_channels`` adds ``load_left_kN`` /
-    ``load_right_kN`` to every deflection.csv (the load h was made with, plus noise).
-    Returns the survey folder.
+    about 4 s of CPU per km: asked for, not default; turned on for ``track_damping`` and
+    ``friction_wedge``, which act on the rides only, unless ``load_channels`` carries them).
+    ``load_channels`` adds ``load_left_kN`` / ``load_right_kN`` to every deflection.csv (the
+    load h was made with, plus noise; with a simulation-side hidden effect the measuring
+    wheel's actual load under it). Every ride over the truth (validation run, dynamic_load's
+    loads, load channels) has the hidden effect's force laws. Returns the survey folder.
     """
     if not km >= 1.0:
         raise ValueError(f"km = {km!r} must be at least 1")
@@ -407,8 +462,10 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
         if dname not in ("increasing", "decreasing"):
             raise ValueError(f"direction {dname!r} must be increasing or decreasing")
     hparams = resolve_params(hidden, hidden_params, _rng(seed, "hidden"))
-    if simulation_laws(hidden, hparams) is not None:  # none yet: see hidden.ACTS_ON
-        raise NotImplementedError(f"{hidden}: simulation-side hidden effects are not modelled")
+    sim_spec = simulation_laws(hidden, hparams)  # the rides' force laws (None: baseline)
+    # an effect on the rides only would leave no trace without a ride that is written out
+    validation_forced = simulation_only(hidden) and not (validation or load_channels)
+    validation = validation or validation_forced
     case = hidden or "clean"
     survey_id = survey_id or f"SYN-{seed}-{case}"
     check_id(survey_id, "survey_id", "synth")
@@ -442,9 +499,14 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
     basin = Basin(rail.EI_Nm2, car.axle_spacing_m, sensor.distance_m, hidden, hparams,
                   track.voids)
     vtrack = None  # the truth track as vehicle input, for the rides
-    if validation or acts_on(hidden, "load"):
+    laws = None  # the rides' force laws under a simulation-side hidden effect
+    if validation or acts_on(hidden, "load") or (load_channels and sim_spec):
         vtrack = ld.fine_track(track.grid.s0_m, fields.DX_M, np.exp(track.log_u),
                                track.prof_mm, rail.EI_Nm2, car.axle_spacing_m)
+        if sim_spec:
+            laws = ld.ride_laws(sim_spec, vtrack, EI_Nm2=rail.EI_Nm2, a_m=car.axle_spacing_m,
+                                voids=[(v.s_start_m, v.s_end_m, *v.params["g_mm"])
+                                       for v in track.voids])
 
     tags = odometer.draw_tags(_rng(seed, "tags"), length, milepost0)
     r_tags = _rng(seed, "tag_faults")
@@ -471,7 +533,7 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
     defl_truth, defl_run = write_run(
         root, main, track, basin, NOMINAL_WHEEL_KN, sensor, car, hidden, seed,
         ("deflection_noise", "dropouts", "load_noise"), gzip, progress, "deflection", vtrack,
-        load_channels)
+        load_channels, laws)
     write_tags(root, rows, gzip)
     wr.write_toml(root / "survey.toml",
                   {"survey_id": survey_id, "line_id": line_id, "direction": direction,
@@ -499,7 +561,7 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
         mapping["pass_"], pass_run = write_run(
             pfolder, pplan, track, basin, pass_wheel_kN, sensor, pass_car, hidden, seed,
             ("pass_noise", "pass_dropouts", "pass_load_noise"), gzip, progress, "pass", vtrack,
-            load_channels)
+            load_channels, laws)
         write_tags(pfolder, odometer.tag_rows(pplan, tags), gzip)
         wr.write_vehicle_toml(pfolder / "vehicle.toml", pass_car,
                               f"lighter deflection car: hopper286k with smaller m_c (and "
@@ -514,7 +576,7 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
         vplan = plan_validation(seed, run_id, direction, length, km)
         mapping["validation"], runs["validation"] = write_validation(
             root / "validation" / run_id, vplan, tags, vtrack, car, milepost0,
-            date + dt.timedelta(days=1), seed, gzip, progress)
+            date + dt.timedelta(days=1), seed, gzip, progress, laws)
         vehicles["validation"] = wr.vehicle_dict(car)
     mapping["missing_tag_id"] = tags[missing]["tag_id"]
     mapping["misread_tag"] = misread_rec
@@ -541,8 +603,9 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
         "validation_run_id": run_id if validation else None,
         "pass_id": pass_id if passes else None,
         "generator": "trackstiff synth (pipeline.synth)",
-        "hidden_effect": {"name": hidden, "in_catalogue": True, "params": hparams,
-                          "acts_on": sorted(ACTS_ON[hidden]) if hidden else []},
+        "hidden_effect": _hidden_record(hidden, hparams, laws, validation_forced,
+                                        acted_on(hidden, laws, validation, load_channels,
+                                                 passes)),
         "constants": {
             "g_mps2": G_MPS2, "H_mm": sensor.H_mm, "distance_m": sensor.distance_m,
             "E_GPa": rail.E_GPa, "I_m4": rail.I_m4, "EI_Nm2": rail.EI_Nm2,
@@ -557,7 +620,8 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
             "load_noise_kN": LOAD_NOISE_KN, "validation_rate_Hz": 1.0 / VALIDATION_DT_S,
         },
         "conventions": truth.conventions(NOMINAL_WHEEL_KN, car.axle_spacing_m / 2 + car.l_c,
-                                         hidden, validation, load_channels),
+                                         hidden, validation, load_channels,
+                                         simulation=laws is not None),
         "mapping": mapping,
         "geometry_offset_m": geometry_offset_m if geometry else None,
         "geometry_offset_mi": geometry_offset_m / M_PER_MI if geometry else None,

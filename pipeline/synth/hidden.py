@@ -2,33 +2,47 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
 
-HIDDEN_EFFECTS = ("dynamic_load", "cubic_foundation", "void", "rail_profile")
+from pipeline.vehicle.params import VehicleParams
+
+HIDDEN_EFFECTS = ("dynamic_load", "cubic_foundation", "void", "rail_profile", "track_damping",
+                  "friction_wedge")
 
 # Where each effect acts in the generator (the dispatch generate.py follows):
 #   "basin"      the two-wheel basin that gives yr (deflection.py: cubic_basin, void_basin)
 #   "h_term"     an extra term of h (deflection.rail_profile_term_mm)
 #   "load"       P is the measuring wheel's actual load, from the reference ride (loads.py)
-#   "simulation" the force laws of the cars ridden over the truth (validation run, actual
-#                loads). No effect has this yet: physics.md gives cubic_foundation and void a
-#                simulation side too, and track_damping / friction_wedge are simulation-only;
-#                they plug in through SIMULATION_LAWS and a law of loads._deriv.
+#   "simulation" the force laws of every car ridden over the truth (the validation run, the
+#                actual loads of dynamic_load, the load channels): SIMULATION_LAWS gives the
+#                law's spec, loads.ride_laws lays it on the truth track, loads._deriv rides it
 ACTS_ON: dict[str, frozenset[str]] = {
     "dynamic_load": frozenset({"load"}),
-    "cubic_foundation": frozenset({"basin"}),
-    "void": frozenset({"basin"}),
+    "cubic_foundation": frozenset({"basin", "simulation"}),
+    "void": frozenset({"basin", "simulation"}),
     "rail_profile": frozenset({"h_term"}),
+    "track_damping": frozenset({"simulation"}),
+    "friction_wedge": frozenset({"simulation"}),
 }
-# name -> f(params) -> pipeline.vehicle.model.ForceLaws for the truth's rides; empty for now
-SIMULATION_LAWS: dict[str, Callable[[dict], object]] = {}
+# name -> f(params) -> the spec of the rides' force laws (loads.ride_laws' keys). The void
+# intervals come from the truth track (generate.build_track), not from the parameters.
+SIMULATION_LAWS: dict[str, Callable[[dict], dict]] = {
+    "cubic_foundation": lambda p: {"contact": "cubic", "y_c_mm": p["y_c"]},
+    "void": lambda p: {"contact": "void", "alpha": p["alpha"]},
+    "track_damping": lambda p: {"c_t0_Ns_per_m": p["c_t0"], "c_t_exponent": p["n"]},
+    "friction_wedge": lambda p: {"mu_w": p["mu_w"], "c_s_Ns_per_m": p["c_s"]},
+}
+
+_CAR = VehicleParams()  # hopper286k: every car the generator rides is one (c_s, c_t shared)
 
 # name -> {param: (unit, lower bound, upper bound, range drawn from when not given or None)}
+# The baseline values: y_c = inf, alpha = 1, n = 0, mu_w = 0 with c_s = the vehicle's.
 PARAMS: dict[str, dict[str, tuple]] = {
     "dynamic_load": {},
-    "cubic_foundation": {"y_c": ("mm", 0.5, 50.0, (3.0, 8.0))},
+    "cubic_foundation": {"y_c": ("mm", 0.5, math.inf, (3.0, 8.0))},
     "void": {
         "alpha": ("-", 0.0, 1.0, None),  # default 0.2, not drawn
         "g": ("mm", 0.05, 20.0, None),  # else drawn 0.5-3 mm per interval and rail
@@ -36,6 +50,15 @@ PARAMS: dict[str, dict[str, tuple]] = {
         "length_m": ("m", 0.5, 50.0, None),  # else 2-8 m per interval
     },
     "rail_profile": {},
+    # docs/synth.md "Hidden effects" says why these ranges
+    "track_damping": {
+        "n": ("-", 0.0, 3.0, (0.5, 1.5)),
+        "c_t0": ("N s/m", 0.0, 1e6, None),  # default the vehicle's c_t (6e4), not drawn
+    },
+    "friction_wedge": {
+        "mu_w": ("-", 0.0, 0.5, (0.05, 0.15)),
+        "c_s": ("N s/m", 0.0, 1e6, (0.0, 0.3 * _CAR.c_s)),  # the wedges replace the damper
+    },
 }
 
 
@@ -93,6 +116,8 @@ def resolve_params(name: str | None, given: dict | None, rng: np.random.Generato
         params.setdefault("alpha", 0.2)
         if "count" in params:
             params["count"] = int(params["count"])
+    if name == "track_damping":
+        params.setdefault("c_t0", _CAR.c_t)
     return params
 
 
@@ -101,9 +126,20 @@ def acts_on(name: str | None, where: str) -> bool:
     return name is not None and where in ACTS_ON[name]
 
 
-def simulation_laws(name: str | None, params: dict):
-    """The force laws of every car the generator rides over this survey's truth, or None for
-    the baseline laws (every case today: no simulation-side effect is modelled yet)."""
+def simulation_laws(name: str | None, params: dict) -> dict | None:
+    """The spec of the force laws of every car the generator rides over this survey's truth
+    (``loads.ride_laws``), or None for the baseline laws."""
     if name is None or name not in SIMULATION_LAWS:
         return None
     return SIMULATION_LAWS[name](params)
+
+
+def simulation_only(name: str | None) -> bool:
+    """Does ``name`` act on the rides only (invisible in h: track_damping, friction_wedge)?"""
+    return name is not None and ACTS_ON[name] == frozenset({"simulation"})
+
+
+def json_params(params: dict) -> dict:
+    """``params`` for the truth file: an infinite value (the cubic baseline) as ``"inf"``."""
+    return {k: "inf" if isinstance(v, float) and math.isinf(v) else v
+            for k, v in params.items()}

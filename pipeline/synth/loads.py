@@ -82,32 +82,35 @@ LAW_IDS = {"linear": 0, "void": 1, "cubic": 2}
 
 
 @numba.njit(cache=True)
-def _row_value(ctab, r, zeta, dz, nk):  # pragma: no cover - compiled
-    """Row ``r`` of the curve table at ``zeta``: its cubic spline, linear past the last node."""
-    kz = int(zeta / dz)
-    if kz >= nk:
-        return ctab[r, 4 * nk] + ctab[r, 4 * nk + 1] * (zeta - nk * dz)
-    d = zeta - kz * dz
-    c = 4 * kz
-    return ((ctab[r, c] * d + ctab[r, c + 1]) * d + ctab[r, c + 2]) * d + ctab[r, c + 3]
-
-
-@numba.njit(cache=True)
 def _ln_multiplier(A, zeta, law, ctab):  # pragma: no cover - compiled
     """``ln m`` of the cubic wheel curve at ``A = beta a`` and ``zeta = asinh(|y| / y_c)``:
-    the rows' splines in zeta, Catmull-Rom across rows (C1 in both)."""
-    n_rows = ctab.shape[0]
-    nk = (ctab.shape[1] - 2) // 4
+    the table's tensor-product cubic spline (C2 in both), linear in zeta past the last node.
+
+    ``ctab`` row ``j`` (A cell ``j``): per zeta cell ``k`` 16 coefficients, ``[16 k + 4 p + q]``
+    multiplying ``dA^(3 - q) dzeta^(3 - p)``; then the end value and end slope in zeta, each
+    a cubic in ``dA`` (4 coefficients).
+    """
+    n_cells = ctab.shape[0]
+    nk = (ctab.shape[1] - 8) // 16
+    dA = 1.0 / law[L_INV_DA]
     dz = law[L_DZ]
-    p = (A - law[L_A0]) * law[L_INV_DA]
-    j = min(max(int(np.floor(p)), 1), n_rows - 3)
-    t = p - j
-    v0 = _row_value(ctab, j - 1, zeta, dz, nk)
-    v1 = _row_value(ctab, j, zeta, dz, nk)
-    v2 = _row_value(ctab, j + 1, zeta, dz, nk)
-    v3 = _row_value(ctab, j + 2, zeta, dz, nk)
-    return 0.5 * (2.0 * v1 + (v2 - v0) * t + (2.0 * v0 - 5.0 * v1 + 4.0 * v2 - v3) * t * t
-                  + (3.0 * (v1 - v2) + v3 - v0) * t * t * t)
+    j = min(max(int(np.floor((A - law[L_A0]) * law[L_INV_DA])), 0), n_cells - 1)
+    da = A - law[L_A0] - j * dA
+    kz = int(zeta * law[L_INV_DZ])
+    if kz >= nk:
+        e = 16 * nk
+        v = ((ctab[j, e] * da + ctab[j, e + 1]) * da + ctab[j, e + 2]) * da + ctab[j, e + 3]
+        sl = ((ctab[j, e + 4] * da + ctab[j, e + 5]) * da + ctab[j, e + 6]) * da \
+            + ctab[j, e + 7]
+        return v + sl * (zeta - nk * dz)
+    d = zeta - kz * dz
+    b = 16 * kz
+    res = 0.0
+    for p in range(4):
+        c = b + 4 * p
+        coef = ((ctab[j, c] * da + ctab[j, c + 1]) * da + ctab[j, c + 2]) * da + ctab[j, c + 3]
+        res = res * d + coef
+    return res
 
 
 @numba.njit(cache=True)
@@ -356,11 +359,11 @@ def travel_track(track: Track, sign: int, s_ref_m: float) -> Track:
 KE_REF_N_PER_M = 50e6  # track_damping's KE_0 = 50 kN/mm
 WEDGE_V0_MPS = 0.01  # friction_wedge's tanh velocity scale
 P_CURVE_MAX_N = 800e3  # the cubic curve table covers wheel loads up to 5 x 159 kN
-CURVE_DA = 0.05  # table row spacing in A = beta a (Catmull-Rom across rows)
+CURVE_DA = 0.125  # table row spacing in A = beta a (a u1 ratio of 1.2-1.5 per row)
 CURVE_DZETA = 0.0625  # node spacing in zeta = asinh(y / y_c) (cubic spline along a row)
-CURVE_N = 24  # FD nodes over half a wheelbase, at least (Richardson with 2 x CURVE_N)
-CURVE_H_MAX = 0.03  # FD spacing (dimensionless, 1/beta units) times the cubic's stiffening
-CURVE_TAIL = 9.0  # the FD beam ends this many decay lengths past the wheel
+CURVE_N = 16  # FD nodes over half a wheelbase, at least (Richardson with 2 x CURVE_N)
+CURVE_H_MAX = 0.2  # FD spacing (1/beta units) times the cubic's local stiffening, at most
+CURVE_TAIL = 7.0  # the FD beam ends this many decay lengths past the wheel (e^-14 back)
 
 
 def _Yw_lin(A: np.ndarray) -> np.ndarray:
@@ -444,17 +447,30 @@ def _curve_row_fd(A: float, eta: np.ndarray, N: int) -> np.ndarray:
     raise RuntimeError(f"cubic wheel curve: Newton did not converge at A = {A:.3f}")
 
 
-@functools.lru_cache(maxsize=512)
+@functools.lru_cache(maxsize=1024)
 def _curve_row(j: int, n_zeta: int) -> np.ndarray:
     """Row ``A = j CURVE_DA`` of the curve table: ``ln m`` at ``zeta = k CURVE_DZETA``,
-    k = 0..n_zeta (Richardson extrapolation of two FD resolutions)."""
+    k = 0..n_zeta (Richardson extrapolation of two FD resolutions, the finer grid resolving
+    the cubic's local stiffening ``(1 + 3 eta^2)^(1/4)`` at the top node)."""
     A = j * CURVE_DA
     zeta = CURVE_DZETA * np.arange(1, n_zeta + 1)
     eta = np.sinh(zeta)
-    stiff = (1.0 + 3.0 * eta[-1] ** 2) ** 0.25  # the cubic's local stiffening at the top
+    stiff = (1.0 + 3.0 * eta[-1] ** 2) ** 0.25
     N = max(CURVE_N, int(np.ceil(0.5 * A * stiff / CURVE_H_MAX)))
     s = (4.0 * _curve_row_fd(A, eta, 2 * N) - _curve_row_fd(A, eta, N)) / 3.0
     return np.concatenate([[0.0], np.log(s * _Yw_lin(A) / eta)])  # m = s Yw_lin(A) / eta
+
+
+def _eta_at(A: float, s_target: float) -> float:
+    """Wheel deflection ``eta = y / y_c`` at the dimensionless load ``s_target`` on row ``A``
+    (coarse solves on zeta steps of 0.25, enough to size the table; capped at sinh 6)."""
+    zeta = 0.25 * np.arange(1, 25)
+    s = np.empty(0)
+    for lo in range(0, zeta.size, 4):  # stop once past the target: big eta costs Newton steps
+        s = np.r_[s, _curve_row_fd(A, np.sinh(zeta[lo:lo + 4]), CURVE_N)]
+        if s[-1] >= s_target:
+            break
+    return float(np.sinh(np.interp(s_target, s, zeta[:s.size])))
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside
@@ -463,14 +479,13 @@ class CubicCurve:
 
     On uniform track of modulus ``u1`` the two wheels ``a`` apart, both at ``P``, deflect the
     rail under each wheel by ``y``; the law ``S(y) = KE y m`` is that ``P``, with ``KE`` the
-    Winkler two-wheel stiffness of ``u1``. In units of ``beta`` and ``y_c`` the problem has
+    Winkler two-wheel stiffness of ``u1``. In units of ``1/beta`` and ``y_c`` the problem has
     two parameters only, so ``m`` is a function of ``A = beta a`` and ``eta = |y| / y_c``:
-    one table for every ``y_c``, rows every ``CURVE_DA`` in ``A``, nodes every
-    ``CURVE_DZETA`` in ``zeta = asinh(eta)``, ``ln m`` tabulated from direct finite-difference
-    solves (:func:`_curve_row_fd`), a cubic spline along each row (``m'(0) = 0``: the law is
-    odd), Catmull-Rom across rows, linear in ``zeta`` past the last node (the curve's power
-    law). ``table``: per row the spline's cells ``(c3, c2, c1, c0)`` then the end value and
-    slope.
+    one table serves every ``y_c``. Rows every ``CURVE_DA`` in ``A``, nodes every
+    ``CURVE_DZETA`` in ``zeta = asinh(eta)``; ``ln m`` from direct finite-difference solves
+    (:func:`_curve_row_fd`), interpolated by a tensor-product cubic spline (``m'(0) = 0``:
+    the law is odd; not-a-knot elsewhere), linear in ``zeta`` past the last node (the curve's
+    power law). ``table``: see :func:`_ln_multiplier`; ``A0`` its first row.
     """
 
     table: np.ndarray
@@ -479,8 +494,7 @@ class CubicCurve:
 
     @property
     def A_range(self) -> tuple[float, float]:
-        """Rows that a Catmull-Rom lookup can use without clamping."""
-        return self.A0 + CURVE_DA, self.A0 + CURVE_DA * (self.table.shape[0] - 3)
+        return self.A0, self.A0 + CURVE_DA * self.table.shape[0]
 
     def multiplier(self, A: np.ndarray, eta: np.ndarray) -> np.ndarray:
         """``m`` at ``A`` and ``eta = |y| / y_c`` (broadcast; the compiled lookup)."""
@@ -489,8 +503,9 @@ class CubicCurve:
         law = np.zeros(N_LAW)
         law[L_A0], law[L_INV_DA] = self.A0, 1.0 / CURVE_DA
         law[L_INV_DZ], law[L_DZ] = 1.0 / CURVE_DZETA, CURVE_DZETA
-        return np.exp(_ln_m_many(A.ravel(), np.arcsinh(np.abs(eta.ravel())), law,
-                                 self.table)).reshape(A.shape)
+        lnm = _ln_m_many(np.ascontiguousarray(A.ravel()),
+                         np.arcsinh(np.abs(eta.ravel())), law, self.table)
+        return np.exp(lnm).reshape(A.shape)
 
 
 @numba.njit(cache=True)
@@ -501,25 +516,35 @@ def _ln_m_many(A, zeta, law, ctab):  # pragma: no cover - compiled
     return out
 
 
-def cubic_curve(A_lo: float, A_hi: float, eta_max: float) -> CubicCurve:
-    """The table over ``A`` in [A_lo, A_hi] and ``eta`` up to ``eta_max`` (rows on the fixed
-    ``CURVE_DA`` lattice, two to spare each side; rows are cached per process). A few
-    seconds for a survey's range."""
+def _spline_table(A_rows: np.ndarray, lnm: np.ndarray) -> np.ndarray:
+    """The tensor-product spline coefficients of ``lnm`` (rows ``A_rows``, zeta nodes every
+    ``CURVE_DZETA``) in the layout of :func:`_ln_multiplier`."""
     from scipy.interpolate import CubicSpline
 
-    j0 = int(np.floor(A_lo / CURVE_DA)) - 2
-    j1 = int(np.ceil(A_hi / CURVE_DA)) + 2
-    if j0 < 4:
+    nA, nz = lnm.shape
+    nk = nz - 1
+    zeta = CURVE_DZETA * np.arange(nz)
+    sz = CubicSpline(zeta, lnm, axis=1, bc_type=((1, np.zeros(nA)), "not-a-knot"))
+    series = np.column_stack([sz.c.transpose(2, 1, 0).reshape(nA, 4 * nk),  # [k*4 + p]
+                              lnm[:, -1], sz(zeta[-1], 1)])
+    ca = CubicSpline(A_rows, series, axis=0).c  # (q, cell, series)
+    main = ca[:, :, :4 * nk].reshape(4, nA - 1, nk, 4).transpose(1, 2, 3, 0)  # (j, k, p, q)
+    return np.ascontiguousarray(np.column_stack([main.reshape(nA - 1, 16 * nk),
+                                                 ca[:, :, 4 * nk].T, ca[:, :, 4 * nk + 1].T]))
+
+
+def cubic_curve(A_lo: float, A_hi: float, eta_max: float) -> CubicCurve:
+    """The table over ``A`` in [A_lo, A_hi] and ``eta`` up to ``eta_max`` (rows on the fixed
+    ``CURVE_DA`` lattice, one to spare each side, zeta up to a multiple of 0.5: rows are
+    cached per process and reused by other ranges). About 2 s for a survey's range."""
+    j0 = int(np.floor(A_lo / CURVE_DA)) - 1
+    j1 = max(int(np.ceil(A_hi / CURVE_DA)) + 1, j0 + 3)
+    if j0 < 2:
         raise ValueError(f"cubic wheel curve: A = {A_lo:.3f} (u1 near 0) is below the table")
-    n_zeta = 8 * int(np.ceil(np.arcsinh(eta_max) / CURVE_DZETA / 8))  # lattice: rows reused
-    zeta = CURVE_DZETA * np.arange(n_zeta + 1)
-    rows = []
-    for j in range(j0, j1 + 1):  # one batched solve per row
-        lnm = _curve_row(j, n_zeta)
-        sp = CubicSpline(zeta, lnm, bc_type=((1, 0.0), "not-a-knot"))
-        end = [float(lnm[-1]), float(sp(zeta[-1], 1))]
-        rows.append(np.concatenate([sp.c.T.ravel(), end]))
-    return CubicCurve(np.ascontiguousarray(rows), j0 * CURVE_DA, float(zeta[-1]))
+    n_zeta = 8 * int(np.ceil(np.arcsinh(eta_max) / CURVE_DZETA / 8))
+    rows = np.array([_curve_row(j, n_zeta) for j in range(j0, j1 + 1)])  # a solve per row
+    A_rows = CURVE_DA * np.arange(j0, j1 + 1)
+    return CubicCurve(_spline_table(A_rows, rows), float(A_rows[0]), CURVE_DZETA * n_zeta)
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside
@@ -623,16 +648,18 @@ def cubic_laws(track: Track, y_c_mm: float, EI_Nm2: float, a_m: float,
                P_max_N: float = P_CURVE_MAX_N, **base) -> RideLaws:
     """The cubic wheel law on ``track`` (its KE the smoothed Winkler KE of ``u1``): at each
     node the two-wheel curve of the modulus whose Winkler stiffness is the node's KE, so that
-    ``S'(0) = KE``. ``y_c_mm = inf`` is the linear law exactly (``m = 1``: no solve)."""
+    ``S'(0) = KE``, for wheel loads up to ``P_max_N`` (beyond: the curve's power law).
+    ``y_c_mm = inf`` is the linear law exactly (``eta = 0``, ``m = 1``; no solve needed)."""
     A = A_of_KE(track.KE_N_per_m, EI_Nm2, a_m)
     y_c = float(y_c_mm) * 1e-3
+    A_lo, A_hi = float(A.min()), float(A.max())
     if math.isinf(y_c):
-        j0 = int(np.floor(A.min() / CURVE_DA)) - 2
-        n_rows = int(np.ceil(A.max() / CURVE_DA)) + 3 - j0
-        curve = CubicCurve(np.zeros((n_rows, 4 * 8 + 2)), j0 * CURVE_DA, 8 * CURVE_DZETA)
-    else:
-        eta_max = P_max_N / (float(track.KE_N_per_m.min()) * y_c)  # S >= KE y: a bound
-        curve = cubic_curve(float(A.min()), float(A.max()), eta_max)
+        j0 = int(np.floor(A_lo / CURVE_DA)) - 1
+        rows = max(int(np.ceil(A_hi / CURVE_DA)) + 2 - j0, 4)
+        curve = CubicCurve(np.zeros((rows - 1, 16 * 8 + 8)), j0 * CURVE_DA, 8 * CURVE_DZETA)
+    else:  # the softest node deflects most: its eta at P_max sizes the table (20 % spare)
+        s_max = P_max_N * a_m**3 / (8.0 * EI_Nm2 * A_lo**3 * y_c)
+        curve = cubic_curve(A_lo, A_hi, 1.2 * _eta_at(A_lo, s_max))
     return RideLaws(contact="cubic", field=A, y_c_m=y_c, curve=curve, **base)
 
 
@@ -672,20 +699,19 @@ def static_state(params: VehicleParams, track: Track, laws: RideLaws, x_m: float
                                                np.ones(8)]
     S, dS = np.empty(8), np.empty(8)
     w = np.arange(Z_W0, N_DOF)
+    floor = 1e-12 * f_g.max()  # round-off: an equilibrium already (a law at its baseline)
     for _ in range(60):
         _static_springs(y, par, tab, vtab, law, fld, ctab, S, dS)
         resid = K0 @ y[:N_DOF] - f_g
         resid[w] += S
+        if np.abs(resid).max() < floor:
+            return y
         J = K0.copy()
         J[w, w] += dS
         dq = np.linalg.solve(J, -resid)
         y[:N_DOF] += dq
-        if np.abs(dq).max() < 1e-13:
-            _static_springs(y, par, tab, vtab, law, fld, ctab, S, dS)
-            resid = K0 @ y[:N_DOF] - f_g
-            resid[w] += S
-            if np.abs(resid).max() < 1e-6 * f_g.max():
-                return y
+        if np.abs(dq).max() < 1e-13 and np.abs(resid).max() < 1e-6 * f_g.max():
+            return y
     raise RuntimeError("static equilibrium with the hidden laws did not converge")
 
 

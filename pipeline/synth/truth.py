@@ -13,8 +13,11 @@ GRID_PAD_M = 20.0  # the 1 m grid reaches this far past both survey ends
 
 
 def conventions(P_kN: float, body_centre_m: float, hidden: str | None,
-                validation: bool = False, load_channels: bool = False) -> dict[str, str]:
-    """Definitions of every truth value (the outside generator's wording where it applies)."""
+                validation: bool = False, load_channels: bool = False,
+                simulation: bool = False) -> dict[str, str]:
+    """Definitions of every truth value (the outside generator's wording where it applies).
+
+    ``simulation``: the rides carry the hidden effect's force laws (its simulation side)."""
     c = {
         "position": "s_m = true distance (m) along the track from milepost0, increasing "
                     "milepost",
@@ -62,17 +65,27 @@ def conventions(P_kN: float, body_centre_m: float, hidden: str | None,
                              "(smooth_stiffness), unloaded rail level = fine-grid profile; "
                              "start at rest in static equilibrium 60 m before the first "
                              "sample; scipy DOP853 (pipeline.synth.loads)")
-    if load_channels:
+    laws = ("the hidden effect's force laws (hidden_effect.force_laws, physics.md section 3 "
+            "simulation side)" if simulation else "baseline laws")
+    if load_channels and simulation:
+        c["load_channels"] = ("load_left_kN / load_right_kN = the measuring wheel's actual "
+                              "load (axle 1, instantaneous) of the run's car ridden over the "
+                              f"truth track like dynamic_load's P but with {laws} "
+                              "(runs.<run>.actual_load_left_kN / _right_kN) + N(0, "
+                              "load_noise_kN); h is still made with the run's nominal load")
+    elif load_channels:
         c["load_channels"] = ("load_left_kN / load_right_kN = the load h was made with "
                               "(dynamic_load: P; else the run's nominal load) + N(0, "
                               "load_noise_kN)")
     if validation:
         c["wheel_loads"] = ("validation wheel_loads.csv: t_s every 1/validation_rate_Hz; the "
                             "instrumented car (vehicles.validation) ridden over the truth "
-                            "track like dynamic_load's P (baseline laws, whatever the hidden "
-                            "effect), Q_<axle><side>_kN = instantaneous wheel load + N(0, "
-                            "load_noise_kN); odometer_m, speed_mps and tags follow "
-                            "mapping.validation as for the other runs")
+                            f"track like dynamic_load's P ({laws}), Q_<axle><side>_kN = "
+                            "instantaneous wheel load + N(0, load_noise_kN); odometer_m, "
+                            "speed_mps and tags follow mapping.validation as for the other "
+                            "runs")
+    if simulation:
+        c["force_laws"] = _force_law_text(hidden)
     if hidden == "void":
         c["void"] = ("inside a void interval (sensor position), reaction = u*alpha*y for "
                      "y < g, u*(alpha*g + (y - g)) beyond, over the whole beam "
@@ -81,6 +94,26 @@ def conventions(P_kN: float, body_centre_m: float, hidden: str | None,
         c["cubic"] = ("reaction u1*y + u3*y^3 with u3 = u1 / y_c^2, u1 = grid u; "
                       "solve_bvp two-wheel solution at the run's nominal load")
     return c
+
+
+def _force_law_text(hidden: str | None) -> str:
+    """The simulation side of ``hidden`` as the rides apply it (pipeline.synth.loads)."""
+    text = {
+        "cubic_foundation": "wheel spring law S(y) = KE y m(|y|/y_c; A): the two-wheel cubic "
+                            "basin's load-deflection curve (both wheels of the truck at S) of "
+                            "the modulus u1 whose Winkler two-wheel KE is the node's smoothed "
+                            "KE (A = beta a of u1), from direct finite-difference solves "
+                            "(loads.CubicCurve); A linear between nodes",
+        "void": "wheel spring law alpha KE y for y < g, alpha KE g + KE (y - g) beyond; g = "
+                "the void interval's gap per rail on the fine-grid nodes inside it (s_start_m "
+                "to s_end_m, wheel position), 0 elsewhere, smoothed like KE (smooth_stiffness, "
+                "1 m)",
+        "track_damping": "damping under each wheel c_t = c_t0 (KE / 50 kN/mm)^n, KE the "
+                         "smoothed track KE at the wheel",
+        "friction_wedge": "secondary F_s = k_s dz + c_s dz' + mu_w k_s dz tanh(dz' / 0.01 "
+                          "m/s), c_s = the hidden c_s (vehicle.toml keeps the car's own)",
+    }
+    return text.get(hidden or "", "baseline")
 
 
 def feature_record(f: Feature, milepost0: float) -> dict:
