@@ -819,6 +819,8 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
 def _validation_channels(folder: SurveyFolder, work: Path, run, reference,
                          options: ChainOptions) -> tuple[list, list[str]]:
     """A validation run's wheel loads against the run's car ridden over the measured KE(x)."""
+    from scipy.interpolate import make_interp_spline
+
     from pipeline.lab.compare import Channel, sample_every
     from pipeline.simulate import load_track
     from pipeline.vehicle import laws as wheel_laws
@@ -842,20 +844,24 @@ def _validation_channels(folder: SurveyFolder, work: Path, run, reference,
     if not hi > lo + 100.0:
         return [], [f"{prefix}: overlaps the surveyed track by less than 100 m"]
     stride = max(1, x.size // 20000)  # the speed profile, not every sample
+    # 0.1 m output, read with a cubic spline: linear reading of a 0.25 m grid loses ~6 % of
+    # the loads' content near 25 Hz (docs/synth.md), which would read as a model error
     sim = simulate(vehicle, track, (x[::stride], v[::stride]), lo, hi, laws=laws,
-                   lowpass_hz=LOWPASS_HZ)
+                   lowpass_hz=LOWPASS_HZ, output_dx_m=0.1)
+    spline = make_interp_spline(sim["x_m"], sim["Q_N"] / 1e3, k=3, axis=1)
     t = wl["t_s"].to_numpy()
     dt_s = float(np.median(np.diff(t)))
     # past the start transient (the simulation starts at rest at lo), inside the track
     inside = (x >= lo + sim["info"]["overlap_m"]) & (x <= hi)
-    idx = np.flatnonzero(inside)
-    idx = idx[sample_every(x[idx], COMPARE_SPACING_M)]
+    idx = sample_every(x, COMPARE_SPACING_M)  # one grid whatever the transient's length,
+    idx = idx[inside[idx]]  # so that model runs with other effects compare on the same rows
+    at = spline(x[idx])
     out = []
     for i, name in enumerate(WHEEL_NAMES):
         col = wl[f"Q_{name}_kN"].cast(pl.Float64).fill_null(np.nan).to_numpy()
         measured = lowpass_25hz(np.nan_to_num(col, nan=float(np.nanmean(col))), dt_s)
         measured[~np.isfinite(col)] = np.nan
-        predicted = np.interp(x[idx], sim["x_m"], sim["Q_N"][i] / 1e3)
+        predicted = at[i]
         out.append(Channel(prefix, f"Q_{name}", "kN", name[-1],
                            layout.milepost(x[idx] - off[i]), measured[idx], predicted))
     return out, []
@@ -1084,3 +1090,433 @@ class SurveyChain:
             content_sha256=staged["content_sha256"], source_dir=staged["source_dir"],
         )
         return staged
+
+
+# ------------------------------------------------------------------------------ diagnose
+
+DIAGNOSE_FOLDS = 5
+DIAGNOSE_BOOT = 2000
+DIAGNOSE_ALPHA = 0.05  # family-wise, Holm over each step's candidates
+DIAGNOSE_THRESHOLD_PCT = 2.0  # practical threshold of the held-out reduction (docs/lab.md)
+DIAGNOSE_MAX_STEPS = 3
+DIAGNOSE_CORR = 0.9  # sensitivity columns correlating above this: not identifiable
+DIAGNOSE_GN_STEPS = 2  # Gauss-Newton refits (each one evaluation) after the probes
+DIAGNOSE_REFINE = 2  # the winner's further iterations (fresh sensitivities) before adding it
+_INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params")
+
+
+def _link_tree(src: Path, dst: Path) -> None:
+    """Hard-link every file under ``src`` into ``dst`` (copy across file systems)."""
+    import shutil
+
+    if src.is_file():
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if not dst.exists():
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copyfile(src, dst)
+        return
+    for path in src.rglob("*"):
+        if path.is_file():
+            _link_tree(path, dst / path.relative_to(src))
+
+
+def _inversion_signature(effects: tuple[str, ...]) -> list:
+    """The effects (with parameters) that change the inversion: same signature, same stiffness."""
+    from pipeline.effects.registry import Effect
+
+    out = []
+    for e in make_effects(effects):
+        if any(getattr(type(e), h) is not getattr(Effect, h) for h in _INVERSION_HOOKS):
+            out.append(e.as_dict())
+    return sorted(out, key=json.dumps)
+
+
+def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: ChainOptions,
+                      effects: tuple[str, ...]) -> pl.DataFrame:
+    """Residual frame of the model with ``effects`` (spec strings) in place of
+    ``options.effects``: invert (only if the inversion changes), prepare the track and compare,
+    in ``work/diagnose/<hash>/`` (inputs hard-linked from ``work``; a finished folder is reused)."""
+    work = Path(work_dir)
+    opts = ChainOptions(options.inversion, tuple(effects), options.y_c_mm)
+    key = hashlib.sha256(json.dumps([opts.as_dict(), pipeline.__version__]).encode()
+                         ).hexdigest()[:16]
+    scratch = work / "diagnose" / key
+    done = scratch / "diagnose_eval.json"
+    if done.exists():
+        return pl.read_parquet(scratch / "derived" / "residuals.parquet")
+    for name in ("validated", "aligned", "rejected", "ingest.json", "align.json"):
+        if (work / name).exists():
+            _link_tree(work / name, scratch / name)
+    if _inversion_signature(tuple(effects)) == _inversion_signature(options.effects):
+        for name in ("derived/stiffness.parquet", "derived/stiffness_10m.parquet",
+                     "invert.json"):
+            _link_tree(work / name, scratch / name)
+    else:
+        invert_step(survey_dir, scratch, opts)
+    if open_survey(survey_dir).validation:
+        simulate_prepare_step(survey_dir, scratch, opts)
+    compare_step(survey_dir, scratch, opts)
+    _write_json(done, {"options": opts.as_dict()})
+    return pl.read_parquet(scratch / "derived" / "residuals.parquet")
+
+
+def _diag_on_rows(base: pl.DataFrame, other: pl.DataFrame) -> np.ndarray:
+    """``other``'s residual on ``base``'s rows (NaN where ``other`` has no such row)."""
+    keys = ["source", "channel", "milepost"]
+    joined = base.select(keys).join(other.select(*keys, r=pl.col("residual")), on=keys,
+                                    how="left", maintain_order="left")
+    return joined["r"].to_numpy().astype(float)
+
+
+def _survey_has(folder: SurveyFolder, work: Path, res: pl.DataFrame) -> set[str]:
+    """What the survey offers the candidates (``Candidate.needs``)."""
+    have = set()
+    if "geometry" in folder.files:
+        have.add("geometry")
+    d = pl.read_parquet_schema(work / "aligned" / "deflection.parquet")
+    if "load_left_kN" in d and "load_right_kN" in d:
+        loads = pl.read_parquet(work / "aligned" / "deflection.parquet",
+                                columns=["load_left_kN"])["load_left_kN"]
+        if loads.null_count() < loads.len():
+            have.add("load_channels")
+    void = folder.config.trackstiff.get("void", {}) if isinstance(
+        folder.config.trackstiff, dict) else {}
+    if isinstance(void, dict) and void.get("intervals"):
+        have.add("void_intervals")
+    if res["source"].str.starts_with("validation/").any():
+        have.add("validation")
+    if res["source"].str.starts_with("passes/").any():
+        have.add("passes")
+    return have
+
+
+@dataclass
+class _Tried:
+    """One candidate fitted and judged at one step."""
+
+    cand: object
+    x: np.ndarray
+    z_fit: np.ndarray  # standardised residual of the full-data fit (evaluated)
+    column: np.ndarray  # change of the standardised prediction the fit makes
+    held: object
+    boot: np.ndarray
+    evaluations: int
+    note: str = ""
+
+
+class _EvalFailedError(Exception):
+    pass
+
+
+def _diag_fit(cand, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray, v: np.ndarray,
+              folds, specs: list[str], n_boot: int, seed: int, refine: int = 0) -> _Tried:
+    """Probe, Gauss-Newton-fit (on all blocks) and judge (held out, fold by fold) one
+    candidate; ``evaluate(specs) -> residual on the base rows`` runs the model. ``refine``:
+    further Gauss-Newton iterations, each with a fresh finite-difference sensitivity at the
+    current point (for the winner, before it is added)."""
+    from pipeline.errors import TrackstiffError
+    from pipeline.lab import diagnose as dg
+
+    n_eval = [0]
+
+    def z_of(x: np.ndarray) -> np.ndarray:
+        try:
+            r = evaluate(tuple([*specs, cand.spec(x)])) * inv_sigma
+        except (TrackstiffError, MemoryError, ValueError, FloatingPointError) as exc:
+            raise _EvalFailedError(f"the model failed at {cand.spec(x)}: {exc}") from None
+        n_eval[0] += 1
+        return np.where(np.isfinite(r), r, z_cur)  # a row it lacks (transient): no change
+
+    def jacobian(x: np.ndarray, z_x: np.ndarray) -> np.ndarray:
+        J = np.empty((z_cur.size, len(cand.knobs)))
+        for i in range(len(cand.knobs)):
+            xp = x.copy()
+            xp[i] = x[i] + cand.x_probe[i] - cand.x_baseline[i]
+            if xp[i] > cand.hi[i]:  # step back from the upper bound instead
+                xp[i] = x[i] - (cand.x_probe[i] - cand.x_baseline[i])
+            J[:, i] = (z_x - z_of(xp)) / (xp[i] - x[i])
+        return J
+
+    def gn_step(em) -> np.ndarray:
+        """One bounded Gauss-Newton step in a trust region of 4 probe steps per parameter."""
+        step = 4.0 * np.abs(cand.x_probe - cand.x_baseline)
+        lo, hi = np.maximum(cand.lo, em.x0 - step), np.minimum(cand.hi, em.x0 + step)
+        trial = dg.Emulator(em.r0, em.J, em.x0, lo, hi)
+        return cand.snap(dg.fit_fold(trial, v, np.ones(z_cur.size, bool)))
+
+    if not cand.knobs:
+        z_on = z_of(np.zeros(0))
+        em = dg.Emulator(z_on, np.zeros((z_on.size, 0)), np.zeros(0), np.zeros(0), np.zeros(0))
+        x = np.zeros(0)
+    else:
+        x = cand.x_baseline
+        em = dg.Emulator(z_cur, jacobian(x, z_cur), x, cand.lo, cand.hi)
+        for it in range(DIAGNOSE_GN_STEPS + refine):
+            if it >= DIAGNOSE_GN_STEPS:  # refinement: a fresh sensitivity where we are
+                em = dg.Emulator(em.r0, jacobian(em.x0, em.r0), em.x0, cand.lo, cand.hi)
+            x_new = gn_step(em)
+            if np.allclose(x_new, x, rtol=1e-3, atol=1e-9):
+                if it >= DIAGNOSE_GN_STEPS - 1:
+                    break
+                continue
+            z_new = z_of(x_new)
+            if np.sum(v * z_new ** 2) > np.sum(v * em.r0 ** 2):  # worse: keep the anchor,
+                J = dg.broyden(em.J, x_new - em.x0, em.r0 - z_new)  # learn from the miss
+                em = dg.Emulator(em.r0, J, em.x0, cand.lo, cand.hi)
+                continue
+            J = dg.broyden(em.J, x_new - em.x0, em.r0 - z_new)
+            em = dg.Emulator(z_new, J, x_new, cand.lo, cand.hi)
+            x = x_new
+    held = dg.heldout(z_cur, em, v, folds)
+    boot = dg.bootstrap_reduction(held.sse_before, held.sse_after, n_boot, seed)
+    return _Tried(cand, x, em.r0, z_cur - em.r0, held, boot, n_eval[0])
+
+
+def _diag_try(cand, *args, **kwargs) -> _Tried | str:
+    """:func:`_diag_fit`, or the one-line reason the model could not be evaluated."""
+    try:
+        return _diag_fit(cand, *args, **kwargs)
+    except _EvalFailedError as exc:
+        return str(exc)
+
+
+def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.ndarray
+                ) -> list[dict]:
+    """Verdicts of one step: Holm over the step's candidates, stability and plausibility,
+    then look-alike pairs (sensitivity columns correlating above ``DIAGNOSE_CORR``)."""
+    from pipeline.lab import diagnose as dg
+    from pipeline.lab.candidates import separating_run
+
+    p = np.array([dg.p_above(t.boot, threshold_pct) for t in tried])
+    p_adj = dg.holm(p) if p.size else p
+    levels = dg.holm_levels(p, alpha) if p.size else p
+    out = []
+    for t, pv, pa, lev in zip(tried, p, p_adj, levels, strict=True):
+        lo_ci, hi_ci = np.quantile(t.boot, [lev, 1 - lev])
+        stable = bool(np.sum(t.held.fold_reduction_pct > 0) >= t.held.fold_reduction_pct.size - 1)
+        on_bound = [k.param for k, xv in zip(t.cand.knobs, t.x, strict=True)
+                    if np.isclose(xv, k.hi) and not np.isclose(k.hi, k.baseline)]
+        why = []
+        if not pa < alpha:
+            why.append(f"held-out reduction not clearly above {threshold_pct:g} %")
+        if not stable:
+            why.append("not stable across folds")
+        if on_bound:
+            why.append(f"fit on the bound of {', '.join(on_bound)} (implausible)")
+        out.append({"tried": t, "p": float(pv), "p_holm": float(pa), "ci": (lo_ci, hi_ci),
+                    "pass": not why, "why": why, "twin": None})
+    for a in out:
+        for b in out:
+            if a is b or not (a["pass"] or b["pass"]):
+                continue
+            c = dg.column_correlation(a["tried"].column, b["tried"].column, v)
+            if abs(c) > DIAGNOSE_CORR and b["tried"].held.reduction_pct > 0:
+                a["twin"] = (b["tried"].cand.effect, c,
+                             separating_run(a["tried"].cand, b["tried"].cand))
+    return out
+
+
+def _diag_row(j: dict, step: int, threshold_pct: float, res: pl.DataFrame,
+              inv_sigma: np.ndarray, z_before: np.ndarray) -> dict:
+    t = j["tried"]
+    kind = res["unit"].to_numpy()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rb = z_before / inv_sigma
+        ra = t.held.r_after / inv_sigma
+
+    def rms(r: np.ndarray, unit: str) -> float | None:
+        m = (kind == unit) & (inv_sigma > 0)
+        return float(np.sqrt(np.mean(r[m] ** 2))) if m.any() else None
+
+    if j["twin"] is not None:
+        verdict = "not_identifiable"
+        other, c, run = j["twin"]
+        note = (f"looks like {other} on these measurements (sensitivity correlation {c:.2f}); "
+                f"{run} would separate them")
+    elif j["pass"]:
+        verdict, note = "missing", None
+    else:
+        verdict, note = "not_supported", "; ".join(j["why"])
+    if t.note:
+        note = f"{note}; {t.note}" if note else t.note
+    params = {k: (v if np.isfinite(v) else "inf") for k, v in t.cand.params(t.x).items()}
+    return {
+        "step": step, "effect": t.cand.effect, "params": json.dumps(params),
+        "spec": t.cand.spec(t.x),
+        "heldout_rmse_before": t.held.rmse_before, "heldout_rmse_after": t.held.rmse_after,
+        "reduction_pct": t.held.reduction_pct, "ci_low_pct": float(j["ci"][0]),
+        "ci_high_pct": float(j["ci"][1]), "p_value": j["p"], "p_holm": j["p_holm"],
+        "threshold_pct": threshold_pct,
+        "fold_reduction_min_pct": float(np.min(t.held.fold_reduction_pct)),
+        "heldout_rmse_before_h_mm": rms(rb, "mm"), "heldout_rmse_after_h_mm": rms(ra, "mm"),
+        "heldout_rmse_before_Q_kN": rms(rb, "kN"), "heldout_rmse_after_Q_kN": rms(ra, "kN"),
+        "verdict": verdict, "note": note, "evaluations": t.evaluations,
+    }
+
+
+def _unavailable_row(cand, step: int, threshold_pct: float, lacking: list[str]) -> dict:
+    what = {"geometry": "a geometry run", "load_channels": "load channels in the deflection log",
+            "void_intervals": "void intervals ([trackstiff.void] in survey.toml)",
+            "validation": "a validation run", "passes": "an extra pass"}
+    return {"step": step, "effect": cand.effect, "params": "{}", "spec": cand.effect,
+            "threshold_pct": threshold_pct, "verdict": "not_supported", "evaluations": 0,
+            "note": "not tried: the survey has no " + ", ".join(what[n] for n in lacking)}
+
+
+def _diag_covariates(work: Path, res: pl.DataFrame) -> dict[str, np.ndarray]:
+    """Covariates of the residual rows for the signature: main-run deflection, stiffness and
+    speed at the milepost (10 m bins), the prediction itself (load or h), position."""
+    stiff = pl.read_parquet(work / "derived" / "stiffness_10m.parquet",
+                            columns=["rail", "milepost", "yr_mm", "KE_kN_per_mm"])
+    out = {"position_mi": res["milepost"].to_numpy(),
+           "predicted": res["predicted"].to_numpy()}
+    mp = res["milepost"].to_numpy()
+    rail = res["rail"].to_numpy()
+    for name in ("yr_mm", "KE_kN_per_mm"):
+        col = np.full(mp.size, np.nan)
+        for r in ("L", "R"):
+            s = stiff.filter(pl.col("rail") == r).sort("milepost")
+            y = s[name].cast(pl.Float64).fill_null(np.nan).to_numpy()
+            ok = np.isfinite(y)
+            if ok.sum() > 1:
+                col[rail == r] = np.interp(mp[rail == r], s["milepost"].to_numpy()[ok], y[ok])
+        out[{"yr_mm": "deflection_mm", "KE_kN_per_mm": "stiffness_kN_per_mm"}[name]] = col
+    return out
+
+
+def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOptions, *,
+                  n_folds: int = DIAGNOSE_FOLDS, n_boot: int = DIAGNOSE_BOOT,
+                  alpha: float = DIAGNOSE_ALPHA, threshold_pct: float = DIAGNOSE_THRESHOLD_PCT,
+                  max_steps: int = DIAGNOSE_MAX_STEPS, seed: int = 0, workers: int = 2,
+                  candidates: tuple[str, ...] | None = None,
+                  progress: Callable[[str], None] | None = None) -> dict:
+    """Which catalogue effects the model run of ``work_dir`` (after ``compare_step`` with
+    ``options``) lacks, by held-out error reduction (``pipeline.lab.diagnose``, docs/lab.md).
+
+    Forward-stepwise: every candidate is fitted (with the stiffness re-inverted when it acts
+    on the inversion) on the fit blocks of each fold and judged on the held-out blocks; the
+    best that passes (Holm-corrected bootstrap bound above ``threshold_pct``, stable across
+    folds, plausible parameters, no look-alike) is added and the rest are tried again. Writes
+    ``work/derived/diagnosis.parquet`` (``schemas.warehouse.DIAGNOSIS``) and
+    ``work/diagnosis.json``; returns the summary (``rows`` as in the table). ``candidates``:
+    the effect names to try (default: every catalogue effect the model lacks)."""
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipeline.lab import diagnose as dg
+    from pipeline.lab.candidates import catalogue
+
+    t0 = time.perf_counter()
+    say = progress or (lambda _msg: None)
+    folder = open_survey(survey_dir)
+    cfg = folder.config
+    work = Path(work_dir)
+    res_path = work / "derived" / "residuals.parquet"
+    if not res_path.exists() or not (work / "compare.json").exists():
+        raise SurveyError(work, "no compare of this model run yet (run the chain first)")
+    cmp = json.loads((work / "compare.json").read_text())
+    base = pl.read_parquet(res_path).select("source", "channel", "unit", "rail", "milepost",
+                                            "measured", "predicted", "residual")
+    if base.height < 100:
+        raise SurveyError(work, "too few compared samples to diagnose (no passes or "
+                          "validation runs?)")
+    floors = dg.channel_floors(base)
+    inv_sigma, v = dg.standardise(base, floors)
+    span_m = float(base["milepost"].max() - base["milepost"].min()) * M_PER_MI
+    block_m, buffer_m = dg.choose_blocks(base, span_m, n_folds)
+    folds = dg.fold_masks(base["milepost"].to_numpy(), block_m, buffer_m, n_folds)
+    vehicle = read_vehicle_toml(folder.vehicle_toml)
+    have = _survey_has(folder, work, base)
+    current = [e for e in options.effects]
+    present = {parse_name(e) for e in current}
+    remaining = [c for c in catalogue(vehicle.c_t, vehicle.c_s) if c.effect not in present
+                 and (candidates is None or c.effect in candidates)]
+
+    def evaluate(specs: tuple[str, ...]) -> np.ndarray:
+        return _diag_on_rows(base, diagnose_evaluate(survey_dir, work, options, specs))
+
+    z = base["residual"].to_numpy() * inv_sigma
+    z0 = z
+    rows: list[dict] = []
+    steps: list[dict] = []
+    n_eval = 0
+    for step in range(max_steps):
+        usable = [c for c in remaining if all(n in have for n in c.needs)]
+        rows += [_unavailable_row(c, step, threshold_pct, [n for n in c.needs if n not in have])
+                 for c in remaining if c not in usable and step == 0]
+        if not usable:
+            break
+        say(f"step {step}: trying {', '.join(c.effect for c in usable)}")
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            outcome = list(pool.map(lambda c, zc=z, cur=tuple(current): _diag_try(
+                c, evaluate, zc, inv_sigma, v, folds, list(cur), n_boot, seed), usable))
+        tried = [t for t in outcome if isinstance(t, _Tried)]
+        n_eval += sum(t.evaluations for t in tried)
+        judged = _diag_judge(tried, threshold_pct, alpha, v)
+        step_rows = [_diag_row(j, step, threshold_pct, base, inv_sigma, z) for j in judged]
+        step_rows += [{**_unavailable_row(c, step, threshold_pct, []), "note": why}
+                      for c, why in zip(usable, outcome, strict=True) if isinstance(why, str)]
+        winners = [(r, j) for r, j in zip(step_rows, judged, strict=True)
+                   if r["verdict"] == "missing"]
+        steps.append({"step": step, "effects": list(current),
+                      "heldout_rmse": dg.combined_rmse(z, v),
+                      "tried": [r["effect"] for r in step_rows]})
+        # a candidate's row is from the latest step that tried it (winners are not retried)
+        rows = [r for r in rows if r["effect"] not in {s["effect"] for s in step_rows}
+                ] + step_rows
+        if not winners:
+            break
+        best_row, best = max(winners, key=lambda rj: rj[0]["reduction_pct"])
+        say(f"step {step}: {best_row['effect']} missing ({best_row['reduction_pct']:.1f} %)")
+        if best["tried"].cand.knobs:  # refine its parameters before adding it
+            fine = _diag_try(best["tried"].cand, evaluate, z, inv_sigma, v, folds,
+                             list(current), n_boot, seed, refine=DIAGNOSE_REFINE)
+            if isinstance(fine, _Tried):
+                n_eval += fine.evaluations
+                if fine.held.reduction_pct >= best["tried"].held.reduction_pct:
+                    best["tried"] = fine
+                    best_row.update(_diag_row(best, step, threshold_pct, base, inv_sigma, z))
+        current.append(best_row["spec"])
+        z = best["tried"].z_fit
+        remaining = [c for c in remaining if c.effect != best_row["effect"]]
+    created = dt.datetime.now(dt.UTC)
+    run_id = cmp["model_run_id"]
+    order = {"missing": 0, "not_identifiable": 1, "not_supported": 2}
+    rows = sorted(rows, key=lambda r: (order[r["verdict"]], r["step"] if r["verdict"] ==
+                                       "missing" else 0, -(r.get("reduction_pct") or -1e9)))
+    added = [r["spec"] for r in rows if r["verdict"] == "missing"]
+    signature = dg.structure_signature(base, z, _diag_covariates(work, base))
+    structure = {s: sig for s, sig in signature.items()
+                 if sig["rms_noise_units"] > 1.25 and (sig["ljung_box_p"] or 1) < 1e-3}
+    frame = wh.DIAGNOSIS.conform(pl.DataFrame(rows, infer_schema_length=None).with_columns(
+        survey_id=pl.lit(cfg.survey_id), line_id=pl.lit(cfg.line_id),
+        model_run_id=pl.lit(run_id), created_at=pl.lit(created)))
+    frame.write_parquet(work / "derived" / "diagnosis.parquet")
+    summary = {
+        "model_run_id": run_id, "survey_id": cfg.survey_id, "effects": list(options.effects),
+        "missing": added, "rows": [{k: r.get(k) for k in frame.columns if k not in (
+            "survey_id", "line_id", "created_at")} | {"evaluations": r.get("evaluations")}
+            for r in rows],
+        "conclusion": ("missing: " + ", ".join(added)) if added else "no missing effect detected",
+        "noise_floor": floors.to_dicts(),
+        "heldout_rmse_baseline": dg.combined_rmse(z0, v),
+        "heldout_rmse_final": dg.combined_rmse(z, v),
+        "steps": steps, "unexplained_structure": structure, "signature": signature,
+        "folds": {"n_folds": n_folds, "block_m": block_m, "buffer_m": buffer_m,
+                  "n_blocks": int(folds.block.max()) + 1},
+        "settings": {"threshold_pct": threshold_pct, "alpha": alpha, "n_boot": n_boot,
+                     "corr_not_identifiable": DIAGNOSE_CORR},
+        "evaluations": n_eval, "seconds": round(time.perf_counter() - t0, 2),
+        "created_at": created.isoformat(),
+    }
+    _write_json(work / "diagnosis.json", summary)
+    return summary
+
+
+def parse_name(spec: str) -> str:
+    """The effect name of a spec string (``"void:g_mm=2"`` -> ``"void"``)."""
+    from pipeline.effects import parse_spec
+
+    return parse_spec(spec)[0]
