@@ -125,9 +125,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _say(f"Ask more with: .venv/bin/trackstiff sql \"select ...\" --warehouse {args.warehouse}")
     _say(f"The seed paper's figures, reproduced on a synthetic survey: {REPO_ROOT / 'docs'}"
          "/figures.md")
+    report = _demo_report(args.warehouse, con)
+    if report:
+        _say(f"The HTML report of {report.stem.removeprefix('report-')}: {report}")
     if status:
         _say("(The deliberately broken sample survey is refused above; that is expected.)")
     return 0
+
+
+def _demo_report(warehouse: Path, con) -> Path | None:
+    """The report of the clean sample survey (else the first), into the warehouse folder."""
+    from pipeline.report import ReportOptions, build_report, write_report
+
+    ids = [r[0] for r in con.sql("select survey_id from surveys order by survey_id").fetchall()]
+    if not ids:
+        return None
+    sid = "TS-CLEAN" if "TS-CLEAN" in ids else ids[0]
+    text = build_report(warehouse, sid, options=ReportOptions(seed_figures=False))
+    return write_report(text, Path(warehouse) / f"report-{sid}.html")
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
@@ -261,6 +276,75 @@ def cmd_sql(args: argparse.Namespace) -> int:
     return 0
 
 
+def _diagnose_table(summary: dict) -> str:
+    """The diagnosis rows as a fixed-width text table (RMSEs in noise-floor units)."""
+    head = ("effect", "verdict", "red %", "CI low", "CI high", "before", "after", "params")
+    lines = [f"{head[0]:<17} {head[1]:<16} {head[2]:>7} {head[3]:>7} {head[4]:>7} "
+             f"{head[5]:>7} {head[6]:>7}  {head[7]}"]
+
+    def num(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f}" if abs(v) < 1e4 else f"{v:.3g}"
+
+    for r in summary["rows"]:
+        lines.append(f"{r['effect']:<17} {r['verdict']:<16} {num(r['reduction_pct']):>7} "
+                     f"{num(r['ci_low_pct']):>7} {num(r['ci_high_pct']):>7} "
+                     f"{num(r['heldout_rmse_before']):>7} {num(r['heldout_rmse_after']):>7}  "
+                     f"{r['params']}")
+        if r.get("note"):
+            lines.append(f"{'':<17} {r['note']}")
+    return "\n".join(lines)
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    import json
+
+    from pipeline.chain import ChainOptions, assemble_step, diagnose_step
+    from pipeline.warehouse import publish, read_manifest
+
+    warehouse = Path(args.warehouse).resolve()
+    entry = read_manifest(warehouse)["surveys"].get(args.survey_id)
+    if entry is None:
+        raise TrackstiffError(f"survey {args.survey_id!r} is not in the warehouse {warehouse}")
+    work = warehouse / "_work" / args.survey_id / entry["key"][:16]
+    if not (work / "compare.json").exists():
+        raise TrackstiffError(f"{work}: no compare of this survey's model run; re-run it with "
+                              "`trackstiff run --force`")
+    opts = json.loads((work / "compare.json").read_text())["options"]
+    options = ChainOptions(opts["inversion"], tuple(opts["effects"]), opts["y_c_mm"])
+    quiet = args.json or args.quiet
+    summary = diagnose_step(entry["source_dir"], work, options, seed=args.seed,
+                            progress=None if quiet else (lambda m: print(m, file=sys.stderr)))
+    staged = assemble_step(entry["source_dir"], work, options)
+    staged["tables"]["diagnosis"] = str(work / "derived" / "diagnosis.parquet")
+    publish(warehouse, staged["survey_id"], staged["line_id"], staged["tables"],
+            key=staged["key"], content_sha256=staged["content_sha256"],
+            source_dir=staged["source_dir"])
+    if args.json:
+        sys.stdout.write(json.dumps(summary["rows"], default=str) + "\n")
+        return 0
+    _say(f"{args.survey_id} ({summary['model_run_id']}, effects: "
+         f"{', '.join(summary['effects']) or 'none'}): {summary['conclusion']}")
+    f = summary["folds"]
+    _say(f"held out: {f['n_blocks']} blocks of {f['block_m']:.0f} m in {f['n_folds']} folds, "
+         f"{f['buffer_m']:.0f} m buffers; RMSE in noise-floor units (1 = at the floor); "
+         f"threshold {summary['settings']['threshold_pct']:g} %, Holm over the candidates")
+    _say(_diagnose_table(summary))
+    _say("noise floor: " + ", ".join(
+        f"{n['source'].split('/')[0]} {n['channel']} {n['noise_floor']:.3g} {n['unit']}"
+        for n in summary["noise_floor"]))
+    for source, sig in summary["unexplained_structure"].items():
+        where = ", ".join(f"{w['milepost_start']:.3f}-{w['milepost_end']:.3f}"
+                          for w in sig["worst_stretches"][:3])
+        corr = ", ".join(f"{k} {v:+.2f}" for k, v in sig["correlation"].items()
+                         if v is not None)
+        _say(f"unexplained structure in {source}: RMS {sig['rms_noise_units']:.2f} x floor, "
+             f"worst at mileposts {where}; spectral peak {sig['peak_wavelength_m'] or 0:.0f} m;"
+             f" correlation {corr}")
+    _say(f"({summary['evaluations']} model evaluations in {summary['seconds']:.0f} s; rows in "
+         f"the diagnosis view of {args.warehouse})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trackstiff", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -337,6 +421,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dpi", type=int, default=110, help="figure resolution (default 110)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("diagnose", help="rank the catalogue effects the survey's model lacks "
+                                        "by held-out error reduction")
+    p.add_argument("survey_id")
+    _warehouse_arg(p)
+    p.add_argument("--json", action="store_true", help="print the diagnosis rows as JSON")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser("sql", help="ad hoc read-only SQL on the warehouse")
     p.add_argument("query")
