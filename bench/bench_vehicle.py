@@ -149,6 +149,8 @@ def main() -> None:
     chunked = simulate(P, track, v, 0.0, acc_m, chunk_m=chunk_m, output_dx_m=fine)
     lp = simulate(P, track, v, 0.0, acc_m, chunk_m=chunk_m, lowpass_hz=25.0)
     aliased = lowpass_25hz_distance(ref["Q_N"][:, ::nsub], 0.25, v)
+    # the filter's end padding spans 15 samples of each series' own step: away from the ends
+    ends = slice(int(0.5 * v / 0.25), -int(0.5 * v / 0.25))
     rows = [
         ("fast, one chunk, vs reference", *errors_N(whole["Q_N"], ref["Q_N"], fine, v)),
         (
@@ -156,9 +158,10 @@ def main() -> None:
             *errors_N(chunked["Q_N"], ref["Q_N"], fine, v),
         ),
         (
-            f"fast, {chunk_m:.0f} m chunks, `lowpass_hz=25` at 0.25 m, vs reference",
+            f"fast, {chunk_m:.0f} m chunks, `lowpass_hz=25` at 0.25 m (its own step, "
+            f"{lp['info']['step_s'] * 1e3:.2f} ms), vs reference, 0.5 s from the ends",
             np.nan,
-            float(np.abs(lp["Q_N"] - ref_lp).max()),
+            float(np.abs(lp["Q_N"] - ref_lp)[:, ends].max()),
         ),
         (
             "reference sampled at 0.25 m, then filtered (aliasing), vs filtered then sampled",
