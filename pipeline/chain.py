@@ -497,7 +497,7 @@ class InversionContext:
 
 
 INVERT_BATCH_ROWS = 1_000_000  # samples per batch: the rows come out rail L, then R, per batch
-INVERT_SLICE_ROWS = 250_000  # samples read, inverted and written at a time: memory stays flat
+INVERT_SLICE_ROWS = 250_000  # at most, samples read, inverted and written at a time
 INVERT_COLUMNS = ["sample", "milepost", "chainage_m", "t_s", "speed_true_mps",
                   "inside_tags"]  # what the inversion reads, with the rail's h (effects: all)
 
@@ -506,8 +506,9 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     """h to yr to (u, KE) per sample and rail, a slice of samples at a time (vectorised).
 
     The rows come out per batch of ``INVERT_BATCH_ROWS`` samples, rail L then R; each rail of
-    a batch is read, inverted and written ``INVERT_SLICE_ROWS`` samples at a time (what the
-    effects see), and the 10 m bins are summed slice by slice."""
+    a batch is read, inverted and written a slice at a time (a row group of the aligned log,
+    at most ``INVERT_SLICE_ROWS`` samples: what the effects see), and the 10 m bins are summed
+    slice by slice. Memory stays flat with the survey's length."""
     import pyarrow.parquet as pq
 
     folder = open_survey(survey_dir)
@@ -928,8 +929,8 @@ def compare_history(work: Path, survey_id: str, line_id: str) -> list[dict]:
     rows = []
     for path in sorted(work.parent.glob("*/compare.json")):
         c = json.loads(path.read_text())
-        if not c.get("model_run_id", "").startswith(f"{survey_id}-"):
-            continue
+        if not c.get("model_run_id", "").startswith(f"{survey_id}-") or not c["rmse"]:
+            continue  # another survey's, or nothing measured to compare with
         rows.append({
             "model_run_id": c["model_run_id"], "survey_id": survey_id, "line_id": line_id,
             "kind": "compare", "processing_key": c["processing_key"],
@@ -969,7 +970,9 @@ def anomalies_step(survey_dir: str | Path, work_dir: str | Path, options: ChainO
         parts.append(load_anomalies([p for p in pair if p.exists()], features, thresholds,
                                     model_run_id=sim_id))
     found = wh.ANOMALIES.conform(pl.concat(parts)).sort("milepost_start")
-    found.write_parquet(work / "derived" / "anomalies.parquet")
+    out = work / "derived" / "anomalies.parquet"
+    found.write_parquet(out.with_suffix(".tmp"))
+    out.with_suffix(".tmp").replace(out)  # a new file: a published hard link keeps the old
     summary = {"counts": dict(found.group_by("kind").len().iter_rows())}
     _write_json(work / "anomalies.json", summary)
     return summary
@@ -1140,8 +1143,9 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
     in ``work/diagnose/<hash>/`` (inputs hard-linked from ``work``; a finished folder is reused)."""
     work = Path(work_dir)
     opts = ChainOptions(options.inversion, tuple(effects), options.y_c_mm)
-    key = hashlib.sha256(json.dumps([opts.as_dict(), pipeline.__version__]).encode()
-                         ).hexdigest()[:16]
+    made = json.loads((work / "compare.json").read_text()).get("created_at")  # a new base
+    key = hashlib.sha256(json.dumps([opts.as_dict(), pipeline.__version__, made]).encode()
+                         ).hexdigest()[:16]  # compare (new code, new data): new evaluations
     scratch = work / "diagnose" / key
     done = scratch / "diagnose_eval.json"
     if done.exists():
@@ -1155,11 +1159,110 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
             _link_tree(work / name, scratch / name)
     else:
         invert_step(survey_dir, scratch, opts)
-    if open_survey(survey_dir).validation:
+    folder = open_survey(survey_dir)
+    void = next((e for e in make_effects(tuple(effects)) if e.name == "void"), None)
+    if void is not None:  # the hanging-tie inversion inside the intervals (see _void_*)
+        _void_stiffness(folder, scratch, void)
+    if folder.validation:
         simulate_prepare_step(survey_dir, scratch, opts)
     compare_step(survey_dir, scratch, opts)
+    if void is not None:
+        _void_passes(folder, scratch, void)
     _write_json(done, {"options": opts.as_dict()})
     return pl.read_parquet(scratch / "derived" / "residuals.parquet")
+
+
+# The void effect's inversion side for the diagnosis (the catalogue's Void acts on the
+# simulation only so far): inside the survey's void intervals the main run's yr is inverted
+# with the hanging-tie basin (pipeline.stiffness.cubic.BilinearGapLaw, the FD two-wheel solve),
+# so KE(x) there is the supported track's Winkler stiffness the void law expects, and the
+# passes' h there is predicted with the same basin at the pass's load.
+VOID_U_GRID_MPA = np.geomspace(1.0, 400.0, 48)
+
+
+def _void_intervals(folder: SurveyFolder, void) -> list[tuple[float, float]]:
+    found = void.intervals or void.intervals_from(folder.config.trackstiff,
+                                                  folder.rel(folder.root / "survey.toml"))
+    return [(float(i[0]), float(i[1])) for i in found]
+
+
+def _inside(milepost: np.ndarray, intervals: list[tuple[float, float]]) -> np.ndarray:
+    m = np.zeros(milepost.shape, bool)
+    for lo, hi in intervals:
+        m |= (milepost >= lo) & (milepost <= hi)
+    return m
+
+
+def _void_yr_table(g_mm: float, alpha: float, P_kN: float, EI_Nm2: float, d_m: float,
+                   a_m: float) -> np.ndarray:
+    """yr (mm) of the two-wheel basin on the hanging-tie foundation over ``VOID_U_GRID_MPA``
+    (increasing in u is decreasing in yr)."""
+    from pipeline.stiffness.cubic import BilinearGapLaw, solve_two_wheel
+    from pipeline.stiffness.winkler import two_wheel
+
+    if g_mm <= 0 or alpha >= 1:
+        return two_wheel(VOID_U_GRID_MPA, P_kN, EI_Nm2, d_m, a_m)[0]
+    return solve_two_wheel(VOID_U_GRID_MPA, P_kN, EI_Nm2, d_m, a_m,
+                           BilinearGapLaw(g_mm, alpha))[0]
+
+
+def _void_stiffness(folder: SurveyFolder, scratch: Path, void) -> None:
+    """Re-invert the main run inside the void intervals (common gap ``g_mm`` both rails)."""
+    from pipeline.stiffness.winkler import two_wheel
+
+    cfg = folder.config
+    a_m = read_vehicle_toml(folder.vehicle_toml).axle_spacing_m
+    path = scratch / "derived" / "stiffness.parquet"
+    stiff = pl.read_parquet(path)
+    inside = _inside(stiff["milepost"].to_numpy(), _void_intervals(folder, void))
+    yr = stiff["yr_mm"].cast(pl.Float64).fill_null(np.nan).to_numpy()
+    P = stiff["P_kN"].to_numpy()
+    u = stiff["u_MPa"].cast(pl.Float64).fill_null(np.nan).to_numpy().copy()
+    P0 = float(np.median(P[inside])) if inside.any() else cfg.nominal_wheel_kN
+    table = _void_yr_table(void["g_mm"], void["alpha"], P0, cfg.rail.EI_Nm2,
+                           cfg.sensor.distance_m, a_m)
+    sel = inside & np.isfinite(yr) & (yr > 0)
+    # yr scales with P at fixed u only for Winkler; inside short intervals P is ~constant
+    u[sel] = np.exp(np.interp(-np.log(yr[sel] * P0 / P[sel]), -np.log(table),
+                              np.log(VOID_U_GRID_MPA)))
+    KE = stiff["KE_kN_per_mm"].cast(pl.Float64).fill_null(np.nan).to_numpy().copy()
+    KE[sel] = two_wheel(u[sel], P[sel], cfg.rail.EI_Nm2, cfg.sensor.distance_m, a_m)[2]
+    out = stiff.with_columns(u_MPa=pl.Series(u).fill_nan(None),
+                             KE_kN_per_mm=pl.Series(KE).fill_nan(None))
+    path.unlink()  # a hard link to the base's file: replace it, never write through it
+    out.write_parquet(path)
+
+
+def _void_passes(folder: SurveyFolder, scratch: Path, void) -> None:
+    """The passes' predicted h inside the intervals with the hanging-tie basin at the pass's
+    nominal load, on the re-inverted modulus."""
+    from pipeline.lab.compare import modulus_at
+
+    cfg = folder.config
+    a_m = read_vehicle_toml(folder.vehicle_toml).axle_spacing_m
+    intervals = _void_intervals(folder, void)
+    path = scratch / "derived" / "residuals.parquet"
+    res = pl.read_parquet(path)
+    stiff = pl.read_parquet(scratch / "derived" / "stiffness.parquet",
+                            columns=["rail", "milepost", "u_MPa"])
+    pred = res["predicted"].to_numpy().copy()
+    for run in folder.passes:
+        P_pass = run.nominal_wheel_kN or cfg.nominal_wheel_kN
+        table = _void_yr_table(void["g_mm"], void["alpha"], P_pass, cfg.rail.EI_Nm2,
+                               cfg.sensor.distance_m, a_m)
+        for rail in ("L", "R"):
+            m = ((res["source"] == f"passes/{run.run_id}") & (res["rail"] == rail)).to_numpy()
+            m &= _inside(res["milepost"].to_numpy(), intervals)
+            if not m.any():
+                continue
+            st = stiff.filter(pl.col("rail") == rail)
+            u = modulus_at(res["milepost"].to_numpy()[m], st["milepost"].to_numpy(),
+                           st["u_MPa"].cast(pl.Float64).fill_null(np.nan).to_numpy())
+            yr = np.exp(np.interp(np.log(np.clip(u, VOID_U_GRID_MPA[0], VOID_U_GRID_MPA[-1])),
+                                  np.log(VOID_U_GRID_MPA), np.log(table)))
+            pred[m] = np.where(np.isfinite(u), cfg.sensor.H_mm - yr, pred[m])
+    res.with_columns(predicted=pred, residual=pl.col("measured") - pl.Series(pred)
+                     ).write_parquet(path)
 
 
 def _diag_on_rows(base: pl.DataFrame, other: pl.DataFrame) -> np.ndarray:
@@ -1201,8 +1304,10 @@ class _Tried:
     z_fit: np.ndarray  # standardised residual of the full-data fit (evaluated)
     column: np.ndarray  # change of the standardised prediction the fit makes
     held: object
-    boot: np.ndarray
     evaluations: int
+    em: object = None  # the emulator the folds were fitted with
+    specs: tuple = ()
+    confirmed: bool = False  # held-out residuals from the model itself at the folds' fits
     note: str = ""
 
 
@@ -1270,8 +1375,33 @@ def _diag_fit(cand, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray, v: np.nd
             em = dg.Emulator(z_new, J, x_new, cand.lo, cand.hi)
             x = x_new
     held = dg.heldout(z_cur, em, v, folds)
-    boot = dg.bootstrap_reduction(held.sse_before, held.sse_after, n_boot, seed)
-    return _Tried(cand, x, em.r0, z_cur - em.r0, held, boot, n_eval[0])
+    return _Tried(cand, x, em.r0, z_cur - em.r0, held, n_eval[0], em, tuple(specs),
+                  confirmed=not cand.knobs)
+
+
+def _diag_confirm(t: _Tried, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray,
+                  v: np.ndarray, folds) -> _Tried | str:
+    """The held-out verdict from the model itself: each fold's test blocks predicted by a run
+    of the model at that fold's fitted parameters (snapped; the emulator only chose them)."""
+    from pipeline.errors import TrackstiffError
+    from pipeline.lab import diagnose as dg
+
+    if t.confirmed:
+        return t
+    xs = np.array([t.cand.snap(x) for x in dg.fold_parameters(t.em, v, folds)])
+    r_fold = []
+    n = 0
+    for x in xs:
+        try:
+            r = evaluate(tuple([*t.specs, t.cand.spec(x)])) * inv_sigma
+        except (TrackstiffError, MemoryError, ValueError, FloatingPointError) as exc:
+            return f"the model failed at {t.cand.spec(x)}: {exc}"
+        n += 1
+        r_fold.append(np.where(np.isfinite(r), r, z_cur))
+    held = dg.heldout(z_cur, t.em, v, folds, x_fold=xs, r_fold=r_fold)
+    import dataclasses
+
+    return dataclasses.replace(t, held=held, evaluations=t.evaluations + n, confirmed=True)
 
 
 def _diag_try(cand, *args, **kwargs) -> _Tried | str:
@@ -1282,37 +1412,85 @@ def _diag_try(cand, *args, **kwargs) -> _Tried | str:
         return str(exc)
 
 
-def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.ndarray
+@dataclass
+class _Groups:
+    """The compared sources of a survey: ``index`` per row, ``names``, blocks per row."""
+
+    index: np.ndarray
+    names: list[str]
+    block: np.ndarray
+    n_blocks: int
+
+
+def _diag_groups(res: pl.DataFrame, folds) -> _Groups:
+    names = sorted(res["source"].unique().to_list())
+    index = res["source"].replace_strict(names, list(range(len(names))),
+                                         return_dtype=pl.Int64).to_numpy()
+    return _Groups(index, names, folds.block, int(folds.block.max()) + 1)
+
+
+def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.ndarray,
+                z_cur: np.ndarray, groups: _Groups, folds, n_boot: int, seed: int
                 ) -> list[dict]:
-    """Verdicts of one step: Holm over the step's candidates, stability and plausibility,
-    then look-alike pairs (sensitivity columns correlating above ``DIAGNOSE_CORR``)."""
+    """Verdicts of one step. Each candidate is judged per compared source (a pass, a
+    validation run) with one block bootstrap shared by all sources: it passes where the
+    reduction on its best source clears ``threshold_pct`` after Holm over every candidate and
+    source, no source gets clearly worse (upper bound below ``-threshold_pct``), the best
+    source's reduction is positive in all folds but one, and no fitted parameter sits on its
+    far bound. Then look-alike pairs (sensitivity columns correlating above
+    ``DIAGNOSE_CORR``) are marked."""
     from pipeline.lab import diagnose as dg
     from pipeline.lab.candidates import separating_run
 
-    p = np.array([dg.p_above(t.boot, threshold_pct) for t in tried])
-    p_adj = dg.holm(p) if p.size else p
-    levels = dg.holm_levels(p, alpha) if p.size else p
+    G, K = len(groups.names), groups.n_blocks
+    sb = dg.group_block_sums(v * z_cur ** 2, groups.block, groups.index, G, K)
+    stats_ = []
+    for t in tried:
+        sa = dg.group_block_sums(v * t.held.r_after ** 2, groups.block, groups.index, G, K)
+        boot = dg.bootstrap_reduction(sb, sa, n_boot, seed)  # (n_boot, G)
+        red = dg.reduction_pct(sb.sum(axis=1), sa.sum(axis=1))
+        p = np.array([dg.p_above(boot[:, g], threshold_pct) if sb[g].sum() > 0 else 1.0
+                      for g in range(G)])
+        stats_.append((sa, boot, red, p))
+    p_all = np.concatenate([st[3] for st in stats_]) if stats_ else np.zeros(0)
+    p_adj_all = dg.holm(p_all).reshape(len(tried), G) if p_all.size else p_all
+    level_all = dg.holm_levels(p_all, alpha).reshape(len(tried), G) if p_all.size else p_all
     out = []
-    for t, pv, pa, lev in zip(tried, p, p_adj, levels, strict=True):
-        lo_ci, hi_ci = np.quantile(t.boot, [lev, 1 - lev])
-        stable = bool(np.sum(t.held.fold_reduction_pct > 0) >= t.held.fold_reduction_pct.size - 1)
+    for i, (t, (sa, boot, red, p)) in enumerate(zip(tried, stats_, strict=True)):
+        g = int(np.lexsort((-red, p_adj_all[i]))[0])  # best source: lowest adjusted p
+        lev = level_all[i, g]
+        lo_ci, hi_ci = np.quantile(boot[:, g], [lev, 1 - lev])
+        worse = [groups.names[h] for h in range(G)
+                 if sb[h].sum() > 0 and np.quantile(boot[:, h], 1 - alpha) < -threshold_pct]
+        on_g = groups.index == g
+        fold_red = np.array([dg.reduction_pct(np.sum(v[m] * z_cur[m] ** 2),
+                                              np.sum(v[m] * t.held.r_after[m] ** 2))
+                             for m in (folds.test[f] & on_g for f in range(folds.n_folds))])
+        stable = bool(np.sum(fold_red > 0) >= fold_red.size - 1)
         on_bound = [k.param for k, xv in zip(t.cand.knobs, t.x, strict=True)
                     if np.isclose(xv, k.hi) and not np.isclose(k.hi, k.baseline)]
         why = []
-        if not pa < alpha:
+        if not p_adj_all[i, g] < alpha:
             why.append(f"held-out reduction not clearly above {threshold_pct:g} %")
+        if worse:
+            why.append(f"clearly worse on {', '.join(worse)}")
         if not stable:
             why.append("not stable across folds")
         if on_bound:
             why.append(f"fit on the bound of {', '.join(on_bound)} (implausible)")
-        out.append({"tried": t, "p": float(pv), "p_holm": float(pa), "ci": (lo_ci, hi_ci),
+        out.append({"tried": t, "source": groups.names[g], "group": g,
+                    "p": float(p[g]), "p_holm": float(p_adj_all[i, g]),
+                    "ci": (float(lo_ci), float(hi_ci)), "reduction_pct": float(red[g]),
+                    "rmse_before": float(np.sqrt(sb[g].sum() / v[on_g].sum())),
+                    "rmse_after": float(np.sqrt(sa[g].sum() / v[on_g].sum())),
+                    "combined_pct": t.held.reduction_pct, "fold_min": float(fold_red.min()),
                     "pass": not why, "why": why, "twin": None})
     for a in out:
         for b in out:
             if a is b or not (a["pass"] or b["pass"]):
                 continue
             c = dg.column_correlation(a["tried"].column, b["tried"].column, v)
-            if abs(c) > DIAGNOSE_CORR and b["tried"].held.reduction_pct > 0:
+            if abs(c) > DIAGNOSE_CORR and b["reduction_pct"] > 0:
                 a["twin"] = (b["tried"].cand.effect, c,
                              separating_run(a["tried"].cand, b["tried"].cand))
     return out
@@ -1320,14 +1498,16 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
 
 def _diag_row(j: dict, step: int, threshold_pct: float, res: pl.DataFrame,
               inv_sigma: np.ndarray, z_before: np.ndarray) -> dict:
+    """The ``diagnosis`` row of a judged candidate (RMSEs of its best source, in noise-floor
+    units; per channel kind in mm and kN over the held-out samples of every source)."""
     t = j["tried"]
     kind = res["unit"].to_numpy()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rb = z_before / inv_sigma
-        ra = t.held.r_after / inv_sigma
+    ok = inv_sigma > 0
+    rb = np.where(ok, z_before / np.where(ok, inv_sigma, 1.0), np.nan)
+    ra = np.where(ok, t.held.r_after / np.where(ok, inv_sigma, 1.0), np.nan)
 
     def rms(r: np.ndarray, unit: str) -> float | None:
-        m = (kind == unit) & (inv_sigma > 0)
+        m = (kind == unit) & ok
         return float(np.sqrt(np.mean(r[m] ** 2))) if m.any() else None
 
     if j["twin"] is not None:
@@ -1339,17 +1519,19 @@ def _diag_row(j: dict, step: int, threshold_pct: float, res: pl.DataFrame,
         verdict, note = "missing", None
     else:
         verdict, note = "not_supported", "; ".join(j["why"])
+    where = f"judged on {j['source']}; all sources together {j['combined_pct']:.1f} %"
+    note = f"{note}; {where}" if note else where
     if t.note:
-        note = f"{note}; {t.note}" if note else t.note
+        note = f"{note}; {t.note}"
     params = {k: (v if np.isfinite(v) else "inf") for k, v in t.cand.params(t.x).items()}
     return {
         "step": step, "effect": t.cand.effect, "params": json.dumps(params),
-        "spec": t.cand.spec(t.x),
-        "heldout_rmse_before": t.held.rmse_before, "heldout_rmse_after": t.held.rmse_after,
-        "reduction_pct": t.held.reduction_pct, "ci_low_pct": float(j["ci"][0]),
-        "ci_high_pct": float(j["ci"][1]), "p_value": j["p"], "p_holm": j["p_holm"],
-        "threshold_pct": threshold_pct,
-        "fold_reduction_min_pct": float(np.min(t.held.fold_reduction_pct)),
+        "spec": t.cand.spec(t.x), "source": j["source"],
+        "heldout_rmse_before": j["rmse_before"], "heldout_rmse_after": j["rmse_after"],
+        "reduction_pct": j["reduction_pct"], "ci_low_pct": j["ci"][0],
+        "ci_high_pct": j["ci"][1], "p_value": j["p"], "p_holm": j["p_holm"],
+        "threshold_pct": threshold_pct, "combined_reduction_pct": j["combined_pct"],
+        "fold_reduction_min_pct": j["fold_min"],
         "heldout_rmse_before_h_mm": rms(rb, "mm"), "heldout_rmse_after_h_mm": rms(ra, "mm"),
         "heldout_rmse_before_Q_kN": rms(rb, "kN"), "heldout_rmse_after_Q_kN": rms(ra, "kN"),
         "verdict": verdict, "note": note, "evaluations": t.evaluations,
@@ -1427,6 +1609,7 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     span_m = float(base["milepost"].max() - base["milepost"].min()) * M_PER_MI
     block_m, buffer_m = dg.choose_blocks(base, span_m, n_folds)
     folds = dg.fold_masks(base["milepost"].to_numpy(), block_m, buffer_m, n_folds)
+    groups = _diag_groups(base, folds)
     vehicle = read_vehicle_toml(folder.vehicle_toml)
     have = _survey_has(folder, work, base)
     current = [e for e in options.effects]
@@ -1454,11 +1637,35 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
                 c, evaluate, zc, inv_sigma, v, folds, list(cur), n_boot, seed), usable))
         tried = [t for t in outcome if isinstance(t, _Tried)]
         n_eval += sum(t.evaluations for t in tried)
-        judged = _diag_judge(tried, threshold_pct, alpha, v)
+        judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed)
+        # the screen's passers: refine (fresh sensitivities), then confirm with model runs
+        # at every fold's fitted parameters, and judge the step again on those
+        if any(j["pass"] for j in judged):
+            def confirm(t: _Tried, zc=z, cur=tuple(current)) -> _Tried | str:
+                if t.cand.knobs:
+                    fine = _diag_try(t.cand, evaluate, zc, inv_sigma, v, folds, list(cur),
+                                     n_boot, seed, refine=DIAGNOSE_REFINE)
+                    t = fine if isinstance(fine, _Tried) else t
+                return _diag_confirm(t, evaluate, zc, inv_sigma, v, folds)
+
+            passers = [j["tried"] for j in judged if j["pass"]]
+            with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+                sure = dict(zip(map(id, passers), pool.map(confirm, passers), strict=True))
+            for t in passers:
+                if isinstance(sure[id(t)], str):
+                    t.note = sure[id(t)]
+            tried = [sure[id(t)] if isinstance(sure.get(id(t)), _Tried) else t for t in tried]
+            n_eval += sum(sure[id(t)].evaluations - t.evaluations for t in passers
+                          if isinstance(sure[id(t)], _Tried))
+            judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed)
+            for j in judged:
+                if j["pass"] and not j["tried"].confirmed:
+                    j["pass"] = False
+                    j["why"].append("could not be confirmed by model runs")
         step_rows = [_diag_row(j, step, threshold_pct, base, inv_sigma, z) for j in judged]
         step_rows += [{**_unavailable_row(c, step, threshold_pct, []), "note": why}
                       for c, why in zip(usable, outcome, strict=True) if isinstance(why, str)]
-        winners = [(r, j) for r, j in zip(step_rows, judged, strict=True)
+        winners = [(r, j) for r, j in zip(step_rows, judged, strict=False)
                    if r["verdict"] == "missing"]
         steps.append({"step": step, "effects": list(current),
                       "heldout_rmse": dg.combined_rmse(z, v),
@@ -1468,16 +1675,8 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
                 ] + step_rows
         if not winners:
             break
-        best_row, best = max(winners, key=lambda rj: rj[0]["reduction_pct"])
+        best_row, best = max(winners, key=lambda rj: rj[0]["combined_reduction_pct"])
         say(f"step {step}: {best_row['effect']} missing ({best_row['reduction_pct']:.1f} %)")
-        if best["tried"].cand.knobs:  # refine its parameters before adding it
-            fine = _diag_try(best["tried"].cand, evaluate, z, inv_sigma, v, folds,
-                             list(current), n_boot, seed, refine=DIAGNOSE_REFINE)
-            if isinstance(fine, _Tried):
-                n_eval += fine.evaluations
-                if fine.held.reduction_pct >= best["tried"].held.reduction_pct:
-                    best["tried"] = fine
-                    best_row.update(_diag_row(best, step, threshold_pct, base, inv_sigma, z))
         current.append(best_row["spec"])
         z = best["tried"].z_fit
         remaining = [c for c in remaining if c.effect != best_row["effect"]]

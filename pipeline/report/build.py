@@ -24,6 +24,7 @@ import pipeline
 from pipeline.errors import TrackstiffError
 from pipeline.report import data as rd
 from pipeline.report import html as h
+from pipeline.report import lab as rlab
 from pipeline.report import sections as rs
 from pipeline.report import seed as rseed
 from pipeline.simulate import Layout
@@ -82,6 +83,20 @@ class ReportContext:
         if sim and sim["params"].get("constant_KE_kN_per_mm") is not None:
             return float(sim["params"]["constant_KE_kN_per_mm"])
         return rd.median_KE_kN_per_mm(self.src)
+
+    @cached_property
+    def residuals(self) -> pl.DataFrame:
+        return rd.residuals(self.src)
+
+    @cached_property
+    def diagnosis(self) -> pl.DataFrame | None:
+        return rd.diagnosis(self.src)
+
+    @property
+    def current_compare_id(self) -> str | None:
+        """The model run the published residuals are of (None without residuals)."""
+        ids = self.residuals["model_run_id"].unique().sort().to_list()
+        return ids[-1] if ids else None
 
     @property
     def sign(self) -> int:
@@ -200,12 +215,44 @@ def seed_step(ctx: ReportContext) -> h.Section:
     return rs.seed_section(result, dpi=dpi)
 
 
+def model_fit_step(ctx: ReportContext) -> h.Section:
+    from pipeline.anomalies import load_thresholds
+
+    th = load_thresholds().feature
+    stretches = rlab.failing_stretches(ctx.residuals, ctx.features, reach_m=th.reach.value,
+                                       tie_m=th.tie.value)
+    return rlab.model_fit_section(ctx.residuals, stretches,
+                                  max_panel_mi=ctx.options.max_panel_mi, dpi=ctx.options.dpi)
+
+
+def diagnosis_step(ctx: ReportContext) -> h.Section:
+    return rlab.diagnosis_section(ctx.diagnosis, ctx.survey["survey_id"],
+                                  current_run_id=ctx.current_compare_id, dpi=ctx.options.dpi)
+
+
+def added_variable_step(ctx: ReportContext) -> h.Section:
+    diag = ctx.diagnosis
+    binned = rd.stiffness_10m(ctx.src) if diag is not None and diag.height else None
+    return rlab.added_variable_section(diag, ctx.residuals, binned, ctx.survey["survey_id"],
+                                       dpi=ctx.options.dpi)
+
+
+def error_history_step(ctx: ReportContext) -> h.Section:
+    return rlab.error_history_section(ctx.runs, ctx.survey["survey_id"],
+                                      current_run_id=ctx.current_compare_id,
+                                      dpi=ctx.options.dpi)
+
+
 STEPS: tuple[tuple[str, Step], ...] = (
     ("survey", header_step),
     ("stiffness", stiffness_step),
     ("anomalies", anomalies_step),
     ("wheel loads", wheel_loads_step),
     ("seed figures", seed_step),
+    ("model fit", model_fit_step),
+    ("diagnosis", diagnosis_step),
+    ("added variable", added_variable_step),
+    ("error history", error_history_step),
 )
 
 

@@ -152,3 +152,24 @@ def truth_soft_spots(survey: dict) -> pl.DataFrame | None:
         return None  # not a truth this code understands: report without it
     return pl.DataFrame(rows, schema={"milepost_start": pl.Float64, "milepost_end": pl.Float64,
                                       "kind": pl.String, "name": pl.String})
+
+
+def has_view(src: ReportSource, name: str) -> bool:
+    """Whether the warehouse's catalogue has the view ``name`` (an older warehouse may lack
+    a newer table's view)."""
+    return bool(src.con.sql("select count(*) from duckdb_views() where view_name = $1",
+                            params=[name]).fetchall()[0][0])
+
+
+def residuals(src: ReportSource) -> pl.DataFrame:
+    """The survey's ``residuals`` rows (its current compare), by source, channel, milepost."""
+    return src.frame("select model_run_id, source, channel, unit, rail, milepost, measured, "
+                     "predicted, residual from residuals where survey_id = $1 "
+                     "order by source, channel, milepost")
+
+
+def diagnosis(src: ReportSource) -> pl.DataFrame | None:
+    """The survey's ``diagnosis`` rows, or None when the warehouse has no such view."""
+    if not has_view(src, "diagnosis"):
+        return None
+    return src.frame("select * from diagnosis where survey_id = $1 order by step, effect")
