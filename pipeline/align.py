@@ -11,12 +11,15 @@ Two steps, both pure functions of arrays:
    offset from the deflection car's. The deflection car's body yaw rate over speed is the track
    curvature averaged between its truck centres; the same average of the geometry car's
    curvature, cross-correlated with it, gives the offset to a fraction of a metre.
+   :func:`geometry_offset_pieces` does the same over runs given piece by piece, a block of the
+   grid at a time, so that memory does not grow with the run's length.
 
 Positions are handled as ``s_m = milepost * 1609.344`` (metres of increasing milepost).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -233,6 +236,120 @@ def _boxcar(y: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+# The whole-run correlation works a block of the grid at a time, so that memory does not grow
+# with the run: the grids are filled from pieces of the runs, the boxcar and the correlation
+# carry running sums across blocks. Each grid value is computed exactly as over whole arrays.
+BLOCK_POINTS = 1 << 18  # grid points per block (65 km at 0.25 m)
+Pieces = Iterable[tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """The points of ``np.arange(start, stop, step)``, a slice at a time (numpy fills
+    ``start + i * ((start + step) - start)`` from the third point on: the same here)."""
+
+    start: float
+    step: float
+    n: int
+
+    @classmethod
+    def arange(cls, start: float, stop: float, step: float) -> _Grid:
+        return cls(float(start), float(step), max(int(np.ceil((stop - start) / step)), 0))
+
+    def values(self, i0: int, i1: int) -> np.ndarray:
+        i1 = min(i1, self.n)
+        v = self.start + np.arange(i0, i1) * ((self.start + self.step) - self.start)
+        if i0 <= 1 < i1:
+            v[1 - i0] = self.start + self.step
+        return v
+
+    def count_le(self, x: float) -> int:
+        """Number of grid points <= x."""
+        k = int(np.clip(np.floor((x - self.start) / self.step) + 1, 0, self.n))
+        while k < self.n and self.values(k, k + 1)[0] <= x:  # float rounding: +-1 at most
+            k += 1
+        while k > 0 and self.values(k - 1, k)[0] > x:
+            k -= 1
+        return k
+
+
+def _resample_pieces(pieces: Pieces, grid: _Grid) -> Iterator[np.ndarray]:
+    """:func:`_resample` of the concatenated pieces onto ``grid``, in consecutive slices.
+
+    Positions must ascend across the pieces. Each grid point is interpolated between the same
+    two samples as over the whole arrays (the last sample of a piece is carried to the next).
+    """
+    done, last = 0, None
+    for x, y in pieces:
+        ok = np.isfinite(y) & np.isfinite(x)
+        x, y = x[ok], y[ok]
+        if not len(x):
+            continue
+        if last is not None:
+            x, y = np.concatenate([last[:1], x]), np.concatenate([last[1:], y])
+        upto = grid.count_le(x[-1])
+        for i in range(done, upto, BLOCK_POINTS):
+            yield np.interp(grid.values(i, min(i + BLOCK_POINTS, upto)), x, y,
+                            left=np.nan, right=np.nan)
+        done, last = max(done, upto), np.array([x[-1], y[-1]])
+    for i in range(done, grid.n, BLOCK_POINTS):  # beyond the last sample
+        yield np.full(min(BLOCK_POINTS, grid.n - i), np.nan)
+
+
+def _boxcar_pieces(pieces: Iterable[np.ndarray], n: int) -> Iterator[np.ndarray]:
+    """:func:`_boxcar` of the concatenated pieces, in consecutive slices (same values: the
+    running sum carries across pieces, numpy's cumsum being sequential)."""
+    if n <= 1:
+        yield from pieces
+        return
+    half = n // 2
+    c, c0 = np.zeros(1), 0  # running sums c[c0:], c[k] = sum of the first k values
+    m = received = 0  # next output index; values received
+    for y in pieces:
+        if not len(y):
+            continue
+        new = np.cumsum(y) if received == 0 else np.cumsum(np.concatenate([c[-1:], y]))[1:]
+        c = np.concatenate([c, new])
+        received += len(y)
+        parts = []
+        if m < min(half, received):  # the leading edge
+            parts.append(np.full(min(half, received) - m, np.nan))
+            m = min(half, received)
+        stop = received - half  # out[m] needs c[m + half + 1]
+        if m >= half and stop > m:
+            parts.append((c[m + half + 1 - c0 : stop + half + 1 - c0]
+                          - c[m - half - c0 : stop - half - c0]) / n)
+            m = stop
+        if m >= half:  # drop the sums no later output needs
+            c, c0 = c[m - half - c0 :], m - half
+        if parts:
+            yield np.concatenate(parts)
+    if received > m:  # the trailing edge
+        yield np.full(received - m, np.nan)
+
+
+class _Stream:
+    """Consecutive values of an iterator of arrays: ``take`` consumes, ``peek`` looks ahead."""
+
+    def __init__(self, parts: Iterable[np.ndarray]) -> None:
+        self._it = iter(parts)
+        self._buf = np.zeros(0)
+
+    def peek(self, n: int) -> np.ndarray:
+        parts, have = [self._buf], len(self._buf)
+        while have < n and (nxt := next(self._it, None)) is not None:
+            parts.append(nxt)
+            have += len(nxt)
+        if len(parts) > 1:
+            self._buf = np.concatenate(parts)
+        return self._buf[:n]
+
+    def take(self, n: int) -> np.ndarray:
+        out = self.peek(n)
+        self._buf = self._buf[n:]
+        return out
+
+
 @dataclass(frozen=True)
 class OffsetResult:
     """Geometry offset: ``offset_m`` = geometry milepost minus deflection milepost (m along
@@ -265,13 +382,22 @@ def _xcorr_peak(a: np.ndarray, b: np.ndarray, max_lag: int) -> tuple[float, floa
     b = np.where(np.isfinite(b), b, 0.0)
     a = a - a.mean()
     b = b - b.mean()
-    nfft = 1 << int(np.ceil(np.log2(len(a) + len(b))))
-    spec = np.fft.irfft(np.conj(np.fft.rfft(a, nfft)) * np.fft.rfft(b, nfft), nfft)
-    cc = spec[: 2 * max_lag + 1]
+    cc = _raw_xcorr(a, b, max_lag)
     # energy of the part of b under a at each lag, for a normalised correlation
     cb = np.concatenate([[0.0], np.cumsum(b * b)])
     eb = cb[len(a) : len(a) + 2 * max_lag + 1] - cb[: 2 * max_lag + 1]
-    ea = float(np.dot(a, a))
+    return _peak(cc, float(np.dot(a, a)), eb, max_lag)
+
+
+def _raw_xcorr(a: np.ndarray, b: np.ndarray, max_lag: int) -> np.ndarray:
+    """sum_i a[i] b[i + k] for k = 0 .. 2 max_lag (b zero beyond its end), by FFT."""
+    nfft = 1 << int(np.ceil(np.log2(len(a) + len(b))))
+    spec = np.fft.irfft(np.conj(np.fft.rfft(a, nfft)) * np.fft.rfft(b, nfft), nfft)
+    return spec[: 2 * max_lag + 1]
+
+
+def _peak(cc: np.ndarray, ea: float, eb: np.ndarray, max_lag: int) -> tuple[float, float, int]:
+    """Normalise the centred correlation ``cc`` by the energies, then find its peak."""
     with np.errstate(divide="ignore", invalid="ignore"):
         cc = np.where(eb > 0, cc / np.sqrt(ea * eb), 0.0)
     if ea == 0:
@@ -285,6 +411,57 @@ def _xcorr_peak(a: np.ndarray, b: np.ndarray, max_lag: int) -> tuple[float, floa
         if denom < 0:
             frac = 0.5 * (y0 - y2) / denom
     return float(i - max_lag + frac), float(abs(cc[i])), sign
+
+
+class _Correlation:
+    """:func:`_xcorr_peak` of a (length N) against b (N + 2 max_lag) fed block by block.
+
+    Keeps the raw correlation sum_i a[i] b[i + k] and the sums of a, a^2, b, b^2; centring
+    (subtracting each array's mean) is applied at the end through the sums, which is the same
+    correlation up to float rounding (the means are far smaller than the curvature's spread).
+    """
+
+    def __init__(self, max_lag: int) -> None:
+        self.max_lag, self.lags = max_lag, 2 * max_lag
+        self.n, self.sa, self.saa, self.sb, self.sbb = 0, 0.0, 0.0, 0.0, 0.0
+        self.raw = np.zeros(self.lags + 1)
+        self.head: np.ndarray | None = None  # b[:2 max_lag]
+        self.tail = np.zeros(self.lags)  # b[N : N + 2 max_lag] once the last block is in
+
+    def add(self, a: np.ndarray, b: np.ndarray) -> None:
+        """The next block of a and b from the same index on (b: len(a) + 2 max_lag values,
+        fewer at the end of the run: zeros are assumed beyond)."""
+        a = np.where(np.isfinite(a), a, 0.0)
+        b = np.where(np.isfinite(b), b, 0.0)
+        b = np.concatenate([b, np.zeros(max(len(a) + self.lags - len(b), 0))])
+        self.raw += _raw_xcorr(a, b, self.max_lag)
+        own = b[: len(a)]
+        self.n += len(a)
+        self.sa += float(a.sum())
+        self.saa += float(np.dot(a, a))
+        self.sb += float(own.sum())
+        self.sbb += float(np.dot(own, own))
+        if self.head is None:
+            self.head = b[: self.lags].copy()
+        self.tail = b[len(a) : len(a) + self.lags].copy()
+
+    def peak(self) -> tuple[float, float, int]:
+        n, k = self.n, self.lags
+        if n == 0 or self.head is None:
+            return 0.0, 0.0, 1
+        ma, mb = self.sa / n, (self.sb + float(self.tail.sum())) / (n + k)
+        head, tail = self.head, self.tail
+        # sums of b and b^2 over b[k : k + N], for every lag k
+        w = self.sb - _cumsum0(head) + _cumsum0(tail)
+        q = self.sbb - _cumsum0(head * head) + _cumsum0(tail * tail)
+        cc = self.raw - mb * self.sa - ma * w + n * ma * mb
+        eb = q - 2 * mb * w + n * mb * mb
+        ea = self.saa - n * ma * ma
+        return _peak(cc, ea, eb, self.max_lag)
+
+
+def _cumsum0(x: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(x)])
 
 
 def geometry_offset(
@@ -306,33 +483,69 @@ def geometry_offset(
     (the body turns with the chord between its truck centres) before correlating. The
     offset's stability is checked in separate windows (default: a third of the run, 1-4 km).
     """
-    lo = max(np.nanmin(s_body_m), np.nanmin(geo_s_m) - max_offset_m)
-    hi = min(np.nanmax(s_body_m), np.nanmax(geo_s_m) + max_offset_m)
+    return geometry_offset_pieces(
+        _sorted_piece(s_body_m, kappa_body_per_m), (np.nanmin(s_body_m), np.nanmax(s_body_m)),
+        _sorted_piece(geo_s_m, geo_kappa_per_m), (np.nanmin(geo_s_m), np.nanmax(geo_s_m)),
+        truck_centres_m=truck_centres_m, max_offset_m=max_offset_m, grid_m=grid_m,
+        window_m=window_m,
+    )
+
+
+def _sorted_piece(x: np.ndarray, y: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    order = np.argsort(x)  # when first read: not at all if the runs do not overlap
+    yield x[order], y[order]
+
+
+def geometry_offset_pieces(
+    car: Pieces,
+    car_span_m: tuple[float, float],
+    geo: Pieces,
+    geo_span_m: tuple[float, float],
+    *,
+    truck_centres_m: float,
+    max_offset_m: float = 200.0,
+    grid_m: float = 0.25,
+    window_m: float | None = None,
+) -> OffsetResult:
+    """:func:`geometry_offset` over the runs given piece by piece: memory stays flat with run
+    length (a block of :data:`BLOCK_POINTS` grid points at a time).
+
+    ``car`` yields ``(s_body_m, kappa_body_per_m)`` pieces and ``geo`` ``(geo_s_m,
+    geo_kappa_per_m)`` pieces, positions (m) ascending within and across pieces;
+    ``car_span_m`` and ``geo_span_m`` are each run's lowest and highest position (m).
+    """
+    lo = max(car_span_m[0], geo_span_m[0] - max_offset_m)
+    hi = min(car_span_m[1], geo_span_m[1] + max_offset_m)
     if hi - lo < 4 * max_offset_m:
         return OffsetResult(0.0, 0.0, 1, None, 0)
     if window_m is None:
         window_m = float(np.clip((hi - lo) / 3.0, 1000.0, 4000.0))
-    grid = np.arange(lo, hi, grid_m)
-    order = np.argsort(s_body_m)
-    car = _resample(s_body_m[order], kappa_body_per_m[order], grid)
-    g_order = np.argsort(geo_s_m)
-    geo_grid = np.arange(lo - max_offset_m, hi + max_offset_m, grid_m)
-    geo = _resample(geo_s_m[g_order], geo_kappa_per_m[g_order], geo_grid)
+    grid = _Grid.arange(lo, hi, grid_m)
+    geo_grid = _Grid.arange(lo - max_offset_m, hi + max_offset_m, grid_m)
     n_box = int(round(truck_centres_m / grid_m)) | 1
-    geo = _boxcar(np.nan_to_num(geo), n_box)
+    car_k = _Stream(_resample_pieces(car, grid))
+    geo_k = _Stream(_boxcar_pieces((np.nan_to_num(v) for v in _resample_pieces(geo, geo_grid)),
+                                   n_box))
     pad = int(round(max_offset_m / grid_m))
-    # car[i] (at grid[i]) matches geo at geometry position grid[i] + offset,
-    # i.e. geo[i + pad + lag]: geo starts max_offset_m before grid.
-    lag, corr, sign = _xcorr_peak(car, geo[: len(car) + 2 * pad], pad)
-    offsets = []
     n_win = int(window_m / grid_m)
-    for start in range(0, len(car) - n_win + 1, n_win):
-        seg = slice(start, start + n_win)
-        c = car[seg]
-        if np.nanstd(c) == 0 or np.sum(np.abs(np.nan_to_num(c)) > 1e-4) < n_win // 20:
-            continue  # a window without curves carries no offset information
-        lag_w, corr_w, _ = _xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
-        if corr_w > 0.8:
-            offsets.append(lag_w * grid_m)
+    whole = _Correlation(pad)
+    offsets = []
+    block = n_win * max(1, BLOCK_POINTS // n_win)  # whole windows per block
+    for _ in range(0, grid.n, block):
+        # car[i] (at grid[i]) matches geo at geometry position grid[i] + offset,
+        # i.e. geo[i + pad + lag]: geo starts max_offset_m before grid.
+        car = car_k.peek(block)
+        geo = geo_k.peek(len(car) + 2 * pad)
+        whole.add(car, geo)
+        for start in range(0, len(car) - n_win + 1, n_win):
+            c = car[start : start + n_win]
+            if np.nanstd(c) == 0 or np.sum(np.abs(np.nan_to_num(c)) > 1e-4) < n_win // 20:
+                continue  # a window without curves carries no offset information
+            lag_w, corr_w, _ = _xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
+            if corr_w > 0.8:
+                offsets.append(lag_w * grid_m)
+        car_k.take(len(car))
+        geo_k.take(len(car))
+    lag, corr, sign = whole.peak()
     sd = float(np.std(offsets)) if len(offsets) >= 2 else None
     return OffsetResult(lag * grid_m, corr, sign, sd, len(offsets))

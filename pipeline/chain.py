@@ -511,6 +511,8 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     slice by slice. Memory stays flat with the survey's length."""
     import pyarrow.parquet as pq
 
+    from pipeline.ingest._pipe import Background
+
     folder = open_survey(survey_dir)
     cfg = folder.config
     work = Path(work_dir)
@@ -535,7 +537,9 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     sums: list[pl.DataFrame] = []
     profiles: dict = {}
     n_rows = source.metadata.num_rows
-    with pq.ParquetWriter(out_path, schema, **_parquet_options(schema)) as writer:
+    # the previous slice is compressed and written in a helper thread while this one inverts
+    with (pq.ParquetWriter(out_path, schema, **_parquet_options(schema)) as writer,
+          Background() as behind):
         for start in range(0, n_rows, INVERT_BATCH_ROWS):
             stop = min(start + INVERT_BATCH_ROWS, n_rows)
             for rail in ("L", "R"):
@@ -551,7 +555,7 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
                     for q, n in rows.group_by("quality").len().iter_rows():
                         counts[q] = counts.get(q, 0) + n
                     sums.append(bin_sums(rows))
-                    writer.write_table(rows.to_arrow().cast(schema))
+                    behind.submit(writer.write_table, rows.to_arrow().cast(schema))
     binned = average_bins(sums, inv, ids)
     wh.STIFFNESS_10M.conform(binned).write_parquet(work / "derived" / "stiffness_10m.parquet")
     summary = {"model_run_id": run_id, "key": key, "quality_counts": counts,
@@ -1103,6 +1107,7 @@ DIAGNOSE_ALPHA = 0.05  # family-wise, Holm over each step's candidates
 DIAGNOSE_THRESHOLD_PCT = 2.0  # practical threshold of the held-out reduction (docs/lab.md)
 DIAGNOSE_MAX_STEPS = 3
 DIAGNOSE_CORR = 0.9  # sensitivity columns correlating above this: not identifiable
+DIAGNOSE_TOUCH = 0.05  # a sample whose prediction the fit moves by more (noise-floor units)
 DIAGNOSE_GN_STEPS = 2  # Gauss-Newton refits (each one evaluation) after the probes
 DIAGNOSE_REFINE = 2  # the winner's further iterations (fresh sensitivities) before adding it
 _INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params")
@@ -1443,30 +1448,36 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
     from pipeline.lab.candidates import separating_run
 
     G, K = len(groups.names), groups.n_blocks
-    sb = dg.group_block_sums(v * z_cur ** 2, groups.block, groups.index, G, K)
     stats_ = []
     for t in tried:
-        sa = dg.group_block_sums(v * t.held.r_after ** 2, groups.block, groups.index, G, K)
-        boot = dg.bootstrap_reduction(sb, sa, n_boot, seed)  # (n_boot, G)
-        red = dg.reduction_pct(sb.sum(axis=1), sa.sum(axis=1))
+        # judged on the samples it changes: a local effect (voids) is not drowned by the
+        # kilometres it leaves alone
+        vt = np.where(np.abs(t.column) > DIAGNOSE_TOUCH, v, 0.0)
+        sb = dg.group_block_sums(vt * z_cur ** 2, groups.block, groups.index, G, K)
+        sa = dg.group_block_sums(vt * t.held.r_after ** 2, groups.block, groups.index, G, K)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            boot = np.nan_to_num(dg.bootstrap_reduction(sb, sa, n_boot, seed), nan=0.0)
+            red = np.nan_to_num(dg.reduction_pct(sb.sum(axis=1), sa.sum(axis=1)), nan=0.0)
         p = np.array([dg.p_above(boot[:, g], threshold_pct) if sb[g].sum() > 0 else 1.0
                       for g in range(G)])
-        stats_.append((sa, boot, red, p))
-    p_all = np.concatenate([st[3] for st in stats_]) if stats_ else np.zeros(0)
+        stats_.append((sb, sa, boot, red, p, vt))
+    p_all = np.concatenate([st[4] for st in stats_]) if stats_ else np.zeros(0)
     p_adj_all = dg.holm(p_all).reshape(len(tried), G) if p_all.size else p_all
     level_all = dg.holm_levels(p_all, alpha).reshape(len(tried), G) if p_all.size else p_all
     out = []
-    for i, (t, (sa, boot, red, p)) in enumerate(zip(tried, stats_, strict=True)):
-        g = int(np.lexsort((-red, p_adj_all[i]))[0])  # best source: lowest adjusted p
+    for i, (t, (sb, sa, boot, red, p, vt)) in enumerate(zip(tried, stats_, strict=True)):
+        untouched = np.array([sb[h].sum() <= 0 for h in range(G)])
+        g = int(np.lexsort((-red, untouched, p_adj_all[i]))[0])  # best: lowest adjusted p
         lev = level_all[i, g]
         lo_ci, hi_ci = np.quantile(boot[:, g], [lev, 1 - lev])
         worse = [groups.names[h] for h in range(G)
                  if sb[h].sum() > 0 and np.quantile(boot[:, h], 1 - alpha) < -threshold_pct]
-        on_g = groups.index == g
+        on_g = (groups.index == g) & (vt > 0)
         fold_red = np.array([dg.reduction_pct(np.sum(v[m] * z_cur[m] ** 2),
                                               np.sum(v[m] * t.held.r_after[m] ** 2))
-                             for m in (folds.test[f] & on_g for f in range(folds.n_folds))])
-        stable = bool(np.sum(fold_red > 0) >= fold_red.size - 1)
+                             for m in (folds.test[f] & on_g for f in range(folds.n_folds))
+                             if m.any()])
+        stable = bool(fold_red.size >= 2 and np.sum(fold_red > 0) >= fold_red.size - 1)
         on_bound = [k.param for k, xv in zip(t.cand.knobs, t.x, strict=True)
                     if np.isclose(xv, k.hi) and not np.isclose(k.hi, k.baseline)]
         why = []
@@ -1481,9 +1492,13 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
         out.append({"tried": t, "source": groups.names[g], "group": g,
                     "p": float(p[g]), "p_holm": float(p_adj_all[i, g]),
                     "ci": (float(lo_ci), float(hi_ci)), "reduction_pct": float(red[g]),
-                    "rmse_before": float(np.sqrt(sb[g].sum() / v[on_g].sum())),
-                    "rmse_after": float(np.sqrt(sa[g].sum() / v[on_g].sum())),
-                    "combined_pct": t.held.reduction_pct, "fold_min": float(fold_red.min()),
+                    "rmse_before": float(np.sqrt(sb[g].sum() / vt[on_g].sum()))
+                    if on_g.any() else None,
+                    "rmse_after": float(np.sqrt(sa[g].sum() / vt[on_g].sum()))
+                    if on_g.any() else None,
+                    "touched_pct": float(100.0 * on_g.sum() / max(1, (groups.index == g).sum())),
+                    "combined_pct": t.held.reduction_pct,
+                    "fold_min": float(fold_red.min()) if fold_red.size else None,
                     "pass": not why, "why": why, "twin": None})
     for a in out:
         for b in out:
@@ -1519,7 +1534,8 @@ def _diag_row(j: dict, step: int, threshold_pct: float, res: pl.DataFrame,
         verdict, note = "missing", None
     else:
         verdict, note = "not_supported", "; ".join(j["why"])
-    where = f"judged on {j['source']}; all sources together {j['combined_pct']:.1f} %"
+    where = (f"judged on {j['source']} ({j['touched_pct']:.0f} % of its samples changed); "
+             f"all sources together {j['combined_pct']:.1f} %")
     note = f"{note}; {where}" if note else where
     if t.note:
         note = f"{note}; {t.note}"
@@ -1648,20 +1664,27 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
                     t = fine if isinstance(fine, _Tried) else t
                 return _diag_confirm(t, evaluate, zc, inv_sigma, v, folds)
 
-            passers = [j["tried"] for j in judged if j["pass"]]
-            with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-                sure = dict(zip(map(id, passers), pool.map(confirm, passers), strict=True))
-            for t in passers:
-                if isinstance(sure[id(t)], str):
-                    t.note = sure[id(t)]
-            tried = [sure[id(t)] if isinstance(sure.get(id(t)), _Tried) else t for t in tried]
-            n_eval += sum(sure[id(t)].evaluations - t.evaluations for t in passers
-                          if isinstance(sure[id(t)], _Tried))
-            judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed)
+            # best screen result first; stop at the first one confirmed (the others are
+            # tried again in the next step, against the model with it added)
+            passers = sorted((j for j in judged if j["pass"]),
+                             key=lambda j: -j["combined_pct"])
+            for j in passers:
+                t = j["tried"]
+                sure = confirm(t)
+                if isinstance(sure, str):
+                    t.note = sure
+                    continue
+                n_eval += sure.evaluations - t.evaluations
+                tried = [sure if u is t else u for u in tried]
+                judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot,
+                                     seed)
+                if any(k["pass"] and k["tried"] is sure for k in judged):
+                    break
             for j in judged:
                 if j["pass"] and not j["tried"].confirmed:
                     j["pass"] = False
-                    j["why"].append("could not be confirmed by model runs")
+                    j["why"].append("passed the screen but was not confirmed by model runs "
+                                    "(another candidate was, or the runs failed)")
         step_rows = [_diag_row(j, step, threshold_pct, base, inv_sigma, z) for j in judged]
         step_rows += [{**_unavailable_row(c, step, threshold_pct, []), "note": why}
                       for c, why in zip(usable, outcome, strict=True) if isinstance(why, str)]
@@ -1686,7 +1709,12 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     rows = sorted(rows, key=lambda r: (order[r["verdict"]], r["step"] if r["verdict"] ==
                                        "missing" else 0, -(r.get("reduction_pct") or -1e9)))
     added = [r["spec"] for r in rows if r["verdict"] == "missing"]
-    signature = dg.structure_signature(base, z, _diag_covariates(work, base))
+    r_final = np.where(inv_sigma > 0, z / np.where(inv_sigma > 0, inv_sigma, 1.0), np.nan)
+    final = base.with_columns(residual=pl.Series(r_final))
+    floors_final = dg.channel_floors(final)
+    inv_final, _ = dg.standardise(final, floors_final)
+    signature = dg.structure_signature(base, np.nan_to_num(r_final * inv_final),
+                                       _diag_covariates(work, base))
     structure = {s: sig for s, sig in signature.items()
                  if sig["rms_noise_units"] > 1.25 and (sig["ljung_box_p"] or 1) < 1e-3}
     frame = wh.DIAGNOSIS.conform(pl.DataFrame(rows, infer_schema_length=None).with_columns(
@@ -1699,7 +1727,10 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
             "survey_id", "line_id", "created_at")} | {"evaluations": r.get("evaluations")}
             for r in rows],
         "conclusion": ("missing: " + ", ".join(added)) if added else "no missing effect detected",
-        "noise_floor": floors.to_dicts(),
+        # the floor of the final model's residual: structure the baseline missed can reach
+        # into the metre scale (a rail profile's short waves) and inflate its floor
+        "noise_floor": floors_final.to_dicts(),
+        "noise_floor_baseline": floors.to_dicts(),
         "heldout_rmse_baseline": dg.combined_rmse(z0, v),
         "heldout_rmse_final": dg.combined_rmse(z, v),
         "steps": steps, "unexplained_structure": structure, "signature": signature,

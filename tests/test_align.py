@@ -6,11 +6,13 @@ import numpy as np
 import polars as pl
 import pytest
 
+from pipeline import align
 from pipeline.align import (
     curvature_per_m_from_degree,
     curvature_per_m_from_yaw,
     fit_tags,
     geometry_offset,
+    geometry_offset_pieces,
 )
 from pipeline.survey import M_PER_MI
 
@@ -137,3 +139,103 @@ def test_geometry_offset_recovers_a_synthetic_shift_and_sign():
     res = geometry_offset(body, car_k, geo_s, geo_k, truck_centres_m=12.2, window_m=8000.0)
     assert res.offset_m == pytest.approx(shift, abs=0.25)
     assert res.sign == -1
+
+
+# ---------------------------------------------------------------- streamed offset (flat memory)
+
+
+def _whole_array_offset(s_body, kappa, geo_s, geo_k, *, truck_centres_m, window_m,
+                        max_offset_m=200.0, grid_m=0.25):
+    """The previous implementation: whole-run grids, one FFT over the whole run."""
+    lo = max(np.nanmin(s_body), np.nanmin(geo_s) - max_offset_m)
+    hi = min(np.nanmax(s_body), np.nanmax(geo_s) + max_offset_m)
+    grid = np.arange(lo, hi, grid_m)
+    order, g_order = np.argsort(s_body), np.argsort(geo_s)
+    car = align._resample(s_body[order], kappa[order], grid)
+    geo = align._resample(geo_s[g_order], geo_k[g_order],
+                          np.arange(lo - max_offset_m, hi + max_offset_m, grid_m))
+    geo = align._boxcar(np.nan_to_num(geo), int(round(truck_centres_m / grid_m)) | 1)
+    pad = int(round(max_offset_m / grid_m))
+    lag, corr, sign = align._xcorr_peak(car, geo[: len(car) + 2 * pad], pad)
+    offsets, n_win = [], int(window_m / grid_m)
+    for start in range(0, len(car) - n_win + 1, n_win):
+        c = car[start : start + n_win]
+        if np.nanstd(c) == 0 or np.sum(np.abs(np.nan_to_num(c)) > 1e-4) < n_win // 20:
+            continue
+        lag_w, corr_w, _ = align._xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
+        if corr_w > 0.8:
+            offsets.append(lag_w * grid_m)
+    return lag * grid_m, corr, sign, float(np.std(offsets)) if len(offsets) > 1 else None
+
+
+def _curvy_runs(rng, km=14.0, shift_m=-37.3):
+    """Curves every ~700 m (random degree; also where only the geometry run reaches, at both
+    ends), a stop (speed < 1 m/s: NaN curvature) and noise."""
+    s = np.arange(0.0, km * 1000, 0.3048)
+    centres = np.arange(500.0, km * 1000 - 500, 700.0)
+    centres = np.r_[150.0, centres + rng.uniform(-150, 150, len(centres)), km * 1000 - 150]
+    degs = rng.uniform(-4, 4, len(centres))
+
+    def curvature(x):
+        k = np.zeros_like(x)
+        for c, d in zip(centres, degs, strict=True):
+            ramp = np.clip((x - c + 150) / 50, 0, 1) * np.clip((c + 150 - x) / 50, 0, 1)
+            k += ramp * curvature_per_m_from_degree(d)
+        return k
+
+    body = np.sort(rng.uniform(300, km * 1000 - 300, int(km * 4000)))
+    xs = body[:, None] + np.linspace(-6.1, 6.1, 21)[None, :]
+    car_k = curvature(xs).mean(axis=1) + rng.normal(0, 2e-5, len(body))
+    car_k[(body > 5000) & (body < 5060)] = np.nan  # stopped: no curvature from the yaw rate
+    return body, car_k, s + shift_m, curvature(s)
+
+
+def _pieces(rng, x, y, n):
+    cuts = np.sort(rng.choice(np.arange(1, len(x)), n - 1, replace=False))
+    return list(zip(np.split(x, cuts), np.split(y, cuts), strict=True))
+
+
+def test_streamed_offset_matches_the_whole_run_correlation(monkeypatch):
+    """Runs in pieces and grid blocks (7 blocks here) against the previous whole-array code.
+
+    The grids and windows are computed exactly as before (same sd_m and windows); the whole-run
+    correlation is summed block by block and centred through running sums, which changes
+    only float rounding: 1e-9 m on the offset is ~1e5 times the rounding, 1e-7 of a grid step.
+    """
+    rng = np.random.default_rng(3)
+    body, car_k, geo_s, geo_k = _curvy_runs(rng)
+    monkeypatch.setattr(align, "BLOCK_POINTS", 8000)  # 2 windows of 1 km per block
+    want = _whole_array_offset(body, car_k, geo_s, geo_k, truck_centres_m=12.2, window_m=1000.0)
+    got = geometry_offset_pieces(
+        _pieces(rng, body, car_k, 9), (body.min(), body.max()),
+        _pieces(rng, geo_s, geo_k, 5), (geo_s.min(), geo_s.max()),
+        truck_centres_m=12.2, window_m=1000.0)
+    assert got.offset_m == pytest.approx(want[0], abs=1e-9)
+    assert got.offset_m == pytest.approx(-37.3, abs=0.25)
+    assert got.corr == pytest.approx(want[1], abs=1e-12) and got.sign == want[2]
+    assert got.sd_m == want[3] and got.n_windows >= 10
+    whole = geometry_offset(body, car_k, geo_s, geo_k, truck_centres_m=12.2, window_m=1000.0)
+    assert whole.offset_m == pytest.approx(want[0], abs=1e-9) and whole.sd_m == want[3]
+
+
+def test_grid_and_resampling_pieces_equal_whole_arrays_exactly():
+    """Slices of the grid, the resampling and the boxcar carry their state across pieces: the
+    values must be bit for bit those of numpy over whole arrays (not just close)."""
+    rng = np.random.default_rng(4)
+    lo = rng.uniform(0, 2e6)
+    grid = align._Grid.arange(lo, lo + 2500.3, 0.25)
+    whole = np.arange(lo, lo + 2500.3, 0.25)
+    assert grid.n == len(whole)
+    np.testing.assert_array_equal(np.concatenate([grid.values(0, 1), grid.values(1, 4000),
+                                                  grid.values(4000, grid.n)]), whole)
+    assert grid.count_le(whole[777]) == 778 and grid.count_le(lo - 1) == 0
+    x = np.sort(rng.uniform(lo - 30, lo + 2600, 7000))
+    y = rng.normal(size=len(x))
+    y[rng.random(len(x)) < 0.05] = np.nan
+    parts = list(align._resample_pieces(_pieces(rng, x, y, 11), grid))
+    np.testing.assert_array_equal(np.concatenate(parts), align._resample(x, y, whole))
+    vals = np.nan_to_num(np.concatenate(parts))
+    for n in (1, 49, 20001):  # 20001: longer than the run, all NaN as before
+        cut = np.split(vals, np.sort(rng.choice(np.arange(1, len(vals)), 6, replace=False)))
+        np.testing.assert_array_equal(np.concatenate(list(align._boxcar_pieces(cut, n))),
+                                      align._boxcar(vals, n))

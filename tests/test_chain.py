@@ -157,3 +157,72 @@ def test_dynamic_load_effect_uses_the_measured_wheel_loads(tmp_path):
                          truth)
     assert fixed < 0.7 * base
     assert fixed <= 0.015
+
+
+def _steps(folder: Path, work: Path) -> dict:
+    """Ingest, align and invert only (what the batch sizes act on)."""
+    from pipeline import chain
+
+    chain.ingest_step(folder, work)
+    chain.align_step(folder, work)
+    chain.invert_step(folder, work, chain.ChainOptions())
+    out = {name: pl.read_parquet(work / sub / f"{name}.parquet") for sub, name in (
+        ("aligned", "deflection"), ("aligned", "geometry"), ("aligned", "tags"),
+        ("derived", "stiffness"), ("derived", "stiffness_10m"))}
+    out["align"] = json.loads((work / "align.json").read_text())
+    out["ingest"] = json.loads((work / "ingest.json").read_text())
+    return out
+
+
+@pytest.mark.parametrize("direction", ["increasing", "decreasing"])
+def test_small_batches_give_the_same_outputs(tmp_path, monkeypatch, direction):
+    """Memory stays flat because ingest, align and invert work in chunks, batches, slices and
+    grid blocks; cut small (3 to 18 of each on 3 km), the outputs must not change. Rows and
+    values are compared exactly; the geometry offset to 1e-9 m (its whole-run correlation is
+    summed block by block: float rounding only) and the 10 m means to 1e-12 (sums in parts)."""
+    from pipeline import align, chain, ingest
+    from pipeline.survey import content_sha256
+
+    folder = synth_survey(tmp_path / "in", km=3.0, seed=14, direction=direction)
+    whole = _steps(folder, tmp_path / "whole")
+    # (INVERT_BATCH_ROWS stays: it sets the row order, rail L then R per batch)
+    for mod, name, value in ((chain, "ALIGN_BATCH_ROWS", 997), (chain, "INVERT_SLICE_ROWS", 700),
+                             (align, "BLOCK_POINTS", 6000), (ingest, "CHUNK_BYTES", 50_000)):
+        monkeypatch.setattr(mod, name, value)
+    cut = _steps(folder, tmp_path / "cut")
+    for name in ("deflection", "geometry", "tags", "stiffness"):
+        assert cut[name].equals(whole[name]), name
+    assert cut["deflection"]["sample"].to_list() == list(range(cut["deflection"].height))
+    binned, ref = cut["stiffness_10m"], whole["stiffness_10m"]
+    assert binned.drop(pl.selectors.float()).equals(ref.drop(pl.selectors.float()))
+    for col in ("yr_mm", "P_kN", "KE_sample_mean_kN_per_mm", "u_MPa"):
+        np.testing.assert_allclose(binned[col].to_numpy(), ref[col].to_numpy(), rtol=1e-12)
+    geo_cut, geo_whole = cut["align"].pop("geometry"), whole["align"].pop("geometry")
+    assert cut["align"] == whole["align"]
+    assert geo_cut["offset_m"] == pytest.approx(geo_whole["offset_m"], abs=1e-9)
+    assert geo_cut["sd_m"] == geo_whole["sd_m"] and geo_cut["quality"] == "good"
+    assert cut["ingest"] == whole["ingest"]
+    assert cut["ingest"]["content_sha256"] == content_sha256(folder)  # hashed in a thread
+
+
+def test_10m_bins_equal_a_direct_group_by_of_the_samples(clean20):
+    """The 10 m means are summed slice by slice during the inversion; against one polars
+    group-by over the published samples (the previous code): same bins and counts, means to
+    1e-12 (summation order only), then the same inversion of the mean yr."""
+    from pipeline.survey import M_PER_MI
+
+    stiff, binned = clean20[1]["stiffness"], clean20[1]["binned"]
+    direct = (
+        stiff.filter(pl.col("yr_mm").is_not_null() & pl.col("yr_mm").is_finite())
+        .with_columns(bin=(pl.col("milepost") * M_PER_MI / 10.0).floor().cast(pl.Int64))
+        .group_by("rail", "bin")
+        .agg(pl.len().alias("n"), pl.col("yr_mm").mean(), pl.col("P_kN").mean(),
+             pl.col("KE_kN_per_mm").mean().alias("KE_sample_mean_kN_per_mm"))
+        .filter(pl.col("n") >= 10).sort("rail", "bin")
+    )
+    start = direct["bin"].cast(pl.Float64) * 10.0 / M_PER_MI
+    assert binned["rail"].equals(direct["rail"])
+    np.testing.assert_array_equal(binned["milepost_start"].to_numpy(), start.to_numpy())
+    assert binned["n_samples"].to_list() == direct["n"].to_list()
+    for col in ("yr_mm", "P_kN", "KE_sample_mean_kN_per_mm"):
+        np.testing.assert_allclose(binned[col].to_numpy(), direct[col].to_numpy(), rtol=1e-12)

@@ -38,7 +38,8 @@ REJECTED_SCHEMA = pa.schema(
     ],
     metadata={"table": "rejected", "description": "rows quarantined by ingest"},
 )
-CHUNK_BYTES = 32 << 20  # at most, whatever batch_rows says (bench: 8-32 MB are best)
+CHUNK_BYTES = 16 << 20  # at most, whatever batch_rows says (bench: 8-32 MB are best; with
+# three chunks in flight, 16 MB keeps the peak within 10 % of a one-chunk file's)
 FAST = True  # tests switch the typed fast path off to check that it changes nothing
 THREADS = True  # read ahead / write behind in helper threads (bench compares both)
 
