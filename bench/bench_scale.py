@@ -3,7 +3,7 @@
     python bench/bench_scale.py [--km 100 1000]
 
 For each length a `trackstiff synth` survey (not timed) goes through the chain's steps, each
-in its own process so its peak memory (``ru_maxrss``) is its own: ingest, align, invert,
+in its own process so its peak memory (``VmHWM``) is its own: ingest, align, invert,
 simulate (both stiffness cases, batches on threads), anomalies, assemble + publish. Prints
 Markdown: wall time and peak memory per step and in all (goal: 1000 km in 120 s and 3 GiB,
 memory flat from 100 to 1000 km).
@@ -45,8 +45,11 @@ else:
     st = chain.assemble_step(folder, work, opts)
     publish(wh, st["survey_id"], st["line_id"], st["tables"], key=st["key"],
             content_sha256=st["content_sha256"], source_dir=st["source_dir"])
-print(json.dumps({"wall_s": time.perf_counter() - t,
-                  "peak_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+# VmHWM, not ru_maxrss: a child started by a big parent inherits the parent's ru_maxrss
+hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM:")]
+peak = int(hwm[0].split()[1]) / 1024 if hwm else \
+    resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({"wall_s": time.perf_counter() - t, "peak_MiB": peak}))
 """
 
 
