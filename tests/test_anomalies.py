@@ -4,25 +4,32 @@ Closed forms: a rectangular soft stretch gives a 100 m running mean that is a li
 of the overlap, so the flagged extent and the minimum are exact; Gaussian load bumps cross a
 threshold at ``sigma*sqrt(2 ln(A/excess))``. Truths: synthetic surveys (2 seeds x 6 km) and the
 outside example, scored by the acceptance rule (every switch, crossing, bridge and soft spot of
-100 m mean <= 14 MPa found, recall >= 95 %; >= 90 % of flags at a true one).
+100 m mean <= 14 MPa found, recall >= 95 %; >= 90 % of flags at a true one). Fast routes: the
+streamed numpy detectors give the rows of the first (polars) route, on busy constructed
+frames and files laid out every way the readers handle.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 import pytest
+from polars.testing import assert_frame_equal
 
+import pipeline.anomalies as anomalies
 from pipeline.anomalies import (
     load_anomalies,
+    load_anomalies_polars,
     load_thresholds,
     nearest_feature,
     score_anomalies,
     stiffness_anomalies,
+    stiffness_anomalies_polars,
 )
 from pipeline.chain import SurveyChain
 from pipeline.errors import SurveyError
@@ -300,9 +307,11 @@ Q0 = 159.0
 
 
 def _loads(measured_of, constant_of=None, *, length_m=1500.0, ds=0.1, cases=("constant",
-                                                                             "measured")):
-    """A WHEEL_LOADS-shaped frame: ``*_of(x_m, wheel) -> Q_kN`` per case."""
-    x = np.arange(0.0, length_m, ds)
+                                                                             "measured"),
+           x=None):
+    """A WHEEL_LOADS-shaped frame: ``*_of(x_m, wheel) -> Q_kN`` per case (on ``x``, m, if
+    given)."""
+    x = np.arange(0.0, length_m, ds) if x is None else x
     constant_of = constant_of or (lambda x, w: np.full(x.size, Q0))
     parts = []
     for case in cases:
@@ -394,3 +403,196 @@ def test_empty_inputs_give_empty_conforming_tables(th):
     assert flat.height == 0 and flat.schema == wh.ANOMALIES.polars_schema()
     none = load_anomalies(_loads(lambda x, w: x).head(0), None, th, model_run_id="r")
     assert none.height == 0
+
+
+# ------------------------------------------------------------------------------ fast routes
+#
+# The fast routes (numpy per series, streamed in slices) must give the rows of the first
+# (polars) route. Same float operations in the same order, so the rows agree to the last bit;
+# the stated tolerance, 1e-9 relative, leaves room only for a platform's rounding.
+
+
+def _same_rows(fast: pl.DataFrame, old: pl.DataFrame) -> None:
+    assert fast.schema == old.schema
+    order = ["kind", "survey_id", "milepost_start", "rail", "milepost_end"]
+    assert_frame_equal(fast.sort(order), old.sort(order), check_exact=False, rel_tol=1e-9,
+                       abs_tol=0.0)
+
+
+def _busy_loads(rng: np.random.Generator, length_m: float = 3000.0) -> pl.DataFrame:
+    """Both runs on one grid, noise, and every load kind on some wheels: high loads
+    (+100-160 kN), unloading (down to 3 %, and off the rail), hidden peaks (15-35 % of
+    static, measured run only) and a phase shift between runs (no peak difference)."""
+    spots = rng.uniform(50.0, length_m - 50.0, size=(4, 12))
+
+    def constant(x, w):
+        return Q0 + 30.0 * np.sin(2 * np.pi * x / 1.3) * np.exp(-0.5 * ((x - 1500) / 40) ** 2)
+
+    def measured(x, w):
+        k = WHEELS.index(w)
+        q = constant(x - 0.3, w) + rng.normal(0.0, 2.0, x.size)
+        for x0 in spots[0, k % 12:: 5]:
+            q += _bump(x, x0, rng.uniform(100.0, 160.0), sigma=0.6)
+        for x0 in spots[1, k % 12:: 6]:
+            q -= _bump(x, x0, 0.97 * Q0, sigma=0.8)
+        for x0 in spots[2, k % 12:: 4]:
+            q += _bump(x, x0, rng.uniform(0.15, 0.35) * Q0, sigma=0.4)
+        x0 = spots[3, k]
+        return np.where(np.abs(x - x0) < 1.0, 0.0, q)  # off the rail over 2 m
+
+    # positions 0.2-0.3 m apart: the median spacing sets the peak window (9 samples; 11 at
+    # the least spacing); one wheel's static load drifts past the middle (a per-row value)
+    x = np.cumsum(rng.uniform(0.2, 0.3, int(length_m / 0.25)))
+    drift = (pl.col("wheel") == "4R") & ((pl.col("milepost") - MP0) * M_PER_MI > 1400.0)
+    return _loads(measured, constant, x=x).with_columns(
+        Q_static_kN=pl.when(drift).then(pl.col("Q_static_kN") + 0.5 * pl.col("milepost").sin())
+        .otherwise(pl.col("Q_static_kN")))
+
+
+def _sensitive(th, **sections):
+    """``th`` with some entries replaced: ``section={entry: value}``."""
+    return replace(th, **{
+        name: replace(getattr(th, name), **{k: replace(getattr(getattr(th, name), k), value=v)
+                                            for k, v in entries.items()})
+        for name, entries in sections.items()})
+
+
+def test_fast_load_route_equals_the_polars_route_for_every_kind(th, tmp_path):
+    rng = np.random.default_rng(7)
+    wl = _busy_loads(rng)
+    feats = _features([("switch", "SW-1", 400.0, 430.0), ("bridge", "BR-1", 1800.0, 1900.0)])
+    old = load_anomalies_polars(wl, feats, th, model_run_id="sim-1")
+    assert set(old["kind"]) == {"high_dynamic_load", "wheel_unloading",
+                                "hidden_by_standard_analysis"}
+    assert old.height >= 30 and set(old["severity"]) == {"low", "medium", "high"}
+    _same_rows(load_anomalies(wl, feats, th, model_run_id="sim-1"), old)
+    # as the chain reads it: parquet files of the two runs, in small slices and row groups,
+    # the wheels interleaved chunk by chunk as the simulator writes them
+    chunk = (pl.col("milepost") - MP0).mul(M_PER_MI).floordiv(500.0)
+    paths = []
+    for case in ("measured", "constant"):
+        paths.append(tmp_path / f"{case}.parquet")
+        wl.filter(pl.col("stiffness_case") == case).sort(chunk, "wheel", maintain_order=True) \
+            .write_parquet(paths[-1], row_group_size=3000)
+    _same_rows(load_anomalies(paths, feats, th, model_run_id="sim-1", chunk_rows=7000), old)
+    assert anomalies._twins(paths) == {1: 0}  # one grid, proven: positions read once
+    # the constant run stored in other row groups: no longer provably the same grid
+    wl.filter(pl.col("stiffness_case") == "constant").sort(chunk, "wheel", maintain_order=True) \
+        .write_parquet(tmp_path / "constant-other.parquet", row_group_size=2000)
+    other = [paths[0], tmp_path / "constant-other.parquet"]
+    assert anomalies._twins(other) == {}
+    _same_rows(load_anomalies(other, feats, th, model_run_id="sim-1", chunk_rows=7000), old)
+    # the wheels interleaved row by row (grouped by hashing, not by runs of rows)
+    _same_rows(load_anomalies(wl.sort("milepost", "stiffness_case", "wheel"), feats, th,
+                              model_run_id="sim-1"), old)
+    # the track run the other way (positions descending in the file), and the constant run
+    # on a grid of its own: shifted 0.17 m (more than half a step in places), a tenth of its
+    # samples missing and none over 500-540 m (the nearest sample within tolerance, or none)
+    const = pl.col("stiffness_case") == "constant"
+    gap = ((pl.col("milepost") - MP0) * M_PER_MI).is_between(500.0, 540.0)
+    shifted = wl.with_columns(milepost=pl.when(const).then(pl.col("milepost") + 0.17 / M_PER_MI)
+                              .otherwise(pl.col("milepost"))) \
+        .filter(~const | (pl.Series(rng.uniform(size=wl.height) > 0.1) & ~gap))[::-1]
+    _same_rows(load_anomalies(shifted, feats, th, model_run_id="s", chunk_rows=5000),
+               load_anomalies_polars(shifted, feats, th, model_run_id="s"))
+    # thresholds low enough that the 2 kN noise flags hundreds of short runs: every run edge,
+    # worst sample and window must agree
+    low = _sensitive(th, high_dynamic_load={"increment": 4.0, "medium": 6.0, "high": 8.0,
+                                            "merge_gap": 0.0},
+                     wheel_unloading={"ratio_max": 0.985, "medium": 0.98, "high": 0.97,
+                                      "min_length": 0.5, "merge_gap": 0.0},
+                     hidden_by_standard_analysis={"ratio_min": 0.02, "medium": 0.03,
+                                                  "high": 0.05, "merge_gap": 0.0})
+    old = load_anomalies_polars(wl, None, low, model_run_id="s")
+    assert old.group_by("kind").len()["len"].min() >= 100
+    _same_rows(load_anomalies(paths, None, low, model_run_id="s", chunk_rows=7000), old)
+    _same_rows(load_anomalies(shifted, None, low, model_run_id="s"),
+               load_anomalies_polars(shifted, None, low, model_run_id="s"))
+
+
+def _busy_stiffness(rng: np.random.Generator, length_m: float = 4000.0) -> pl.DataFrame:
+    """Per-sample STIFFNESS of two rails: stiff panels (transitions), soft stretches, noise,
+    samples stiffer than the inversion's range (null KE, below_range) and dropouts."""
+    s = np.cumsum(rng.uniform(0.2, 0.3, int(length_m / 0.25)))  # median step sets windows
+    rows = []
+    for rail in ("L", "R"):
+        ke = np.full(s.size, 60.0)
+        for x0 in rng.uniform(100.0, length_m - 100.0, 8):
+            ke[(s >= x0) & (s < x0 + rng.uniform(8.0, 30.0))] *= rng.uniform(1.6, 3.5)
+        for x0 in rng.uniform(100.0, length_m - 300.0, 3):
+            ke[(s >= x0) & (s < x0 + 150.0)] *= 0.4
+        ke *= np.exp(0.10 * rng.standard_normal(s.size))
+        quality = np.full(s.size, "ok", dtype=object)
+        stiff = (ke > 150.0) & (rng.uniform(size=s.size) < 0.3)
+        drop = rng.uniform(size=s.size) < 0.002
+        quality[stiff], quality[drop] = "below_range", "dropout"
+        ke[stiff | drop] = np.nan
+        rows.append(pl.DataFrame({
+            "survey_id": "S1", "line_id": "LN", "rail": rail, "milepost": _mp(s),
+            "u_MPa": 30.0 * (ke / 60.0) ** (1 / 0.87), "KE_kN_per_mm": ke,
+            "yr_mm": np.where(stiff, -0.1, 2.0), "quality": quality.astype(str),
+        }).with_columns(pl.col("u_MPa", "KE_kN_per_mm").fill_nan(None)))
+    return pl.concat(rows)
+
+
+def test_fast_stiffness_route_equals_the_polars_route(th, tmp_path, monkeypatch):
+    two_pass, real = [], anomalies._transitions_two_pass  # when the one-pass guess fails
+    monkeypatch.setattr(anomalies, "_transitions_two_pass",
+                        lambda *a, **k: two_pass.append(1) or real(*a, **k))
+    rng = np.random.default_rng(5)
+    st = _busy_stiffness(rng)
+    feats = _features([("switch", "SW-1", 1000.0, 1030.0)])
+    old = stiffness_anomalies_polars(st, feats, th, model_run_id="inv-1")
+    assert set(old["kind"]) == {"soft_track", "stiffness_transition"}
+    assert old.filter(pl.col("kind") == "stiffness_transition").height >= 10
+    _same_rows(stiffness_anomalies(st, feats, th, model_run_id="inv-1"), old)
+    # streamed from parquet in slices much shorter than a rail: windows, the median spacing,
+    # the rail's largest KE and runs all cross slice edges. As the chain writes it (a rail per
+    # row group): one pass. Rail R stored backwards (a run towards lower mileposts: read last
+    # slice first), then shuffled (read whole, sorted): two passes.
+    left, right = st.filter(pl.col("rail") == "L"), st.filter(pl.col("rail") == "R")
+    pl.concat([left, right]).write_parquet(tmp_path / "aligned.parquet",
+                                           row_group_size=left.height // 4)
+    _same_rows(stiffness_anomalies(tmp_path / "aligned.parquet", feats, th,
+                                   model_run_id="inv-1", chunk_rows=1700), old)
+    assert not two_pass
+    # a dropout carrying a KE above the rail's others: the file's statistics mislead the
+    # guess of the rail's largest KE (dropouts do not count); the pass must notice
+    first_drop = left["quality"].to_list().index("dropout")
+    odd = left.with_columns(KE_kN_per_mm=pl.when(pl.int_range(pl.len()) == first_drop)
+                            .then(999.0).otherwise(pl.col("KE_kN_per_mm")))
+    pl.concat([odd, right]).write_parquet(tmp_path / "odd.parquet",
+                                          row_group_size=left.height // 4)
+    _same_rows(stiffness_anomalies(tmp_path / "odd.parquet", feats, th, model_run_id="inv-1",
+                                   chunk_rows=1700), old)
+    assert len(two_pass) == 1
+    path = tmp_path / "stiffness.parquet"
+    pl.concat([left, right[::-1]]).write_parquet(path, row_group_size=2500)
+    _same_rows(stiffness_anomalies(path, feats, th, model_run_id="inv-1", chunk_rows=1700),
+               old)
+    assert len(two_pass) == 2
+    pl.concat([right.sample(fraction=1.0, shuffle=True, seed=1), left]) \
+        .write_parquet(tmp_path / "shuffled.parquet", row_group_size=2500)
+    _same_rows(stiffness_anomalies(tmp_path / "shuffled.parquet", feats, th,
+                                   model_run_id="inv-1", chunk_rows=1700), old)
+    # a ratio low enough that the noise flags hundreds of runs, and slices a few windows
+    # long: every sample near a slice edge must get the windows the whole rail gives it
+    low = _sensitive(th, stiffness_transition={"ratio_min": 1.06, "medium": 1.1,
+                                               "high": 1.2, "merge_gap": 0.0})
+    old = stiffness_anomalies_polars(st, None, low, model_run_id="r")
+    assert old.filter(pl.col("kind") == "stiffness_transition").height >= 200
+    _same_rows(stiffness_anomalies(path, None, low, model_run_id="r", chunk_rows=333), old)
+    _same_rows(stiffness_anomalies(tmp_path / "shuffled.parquet", None, low, model_run_id="r",
+                                   chunk_rows=333), old)
+    # rail L sampled half as often: its spacing (read first) is not the survey's median
+    sparse = pl.concat([left[::2], right])
+    two_pass.clear()
+    _same_rows(stiffness_anomalies(sparse, None, low, model_run_id="r"),
+               stiffness_anomalies_polars(sparse, None, low, model_run_id="r"))
+    assert len(two_pass) == 1
+    # with STIFFNESS_10M-like bins for the 100 m means, and with only bins
+    binned = _bins(np.where(np.arange(400) % 97 < 12, 9.0, 30.0))
+    _same_rows(stiffness_anomalies(st, None, th, model_run_id="r", binned=binned),
+               stiffness_anomalies_polars(st, None, th, model_run_id="r", binned=binned))
+    _same_rows(stiffness_anomalies(binned, None, th, model_run_id="r"),
+               stiffness_anomalies_polars(binned, None, th, model_run_id="r"))
