@@ -11,6 +11,7 @@ Work folder layout: ``validated/<file key>.parquet``, ``rejected/<file key>.parq
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import hashlib
 import json
@@ -97,6 +98,20 @@ def _file_keys(folder: SurveyFolder) -> dict[str, tuple[Path, str]]:
 
 def _write_json(path: Path, obj: dict) -> None:
     path.write_text(json.dumps(obj, indent=1, default=str))
+
+
+@contextlib.contextmanager
+def _new_file(path: Path) -> Iterator[Path]:
+    """Write ``path`` as a new file: yield a temporary name, rename it over ``path`` when the
+    block ends without error. A published table is a hard link to a work folder's file, so
+    writing the old file in place would change the warehouse under its readers; a new inode
+    leaves the published one as it was."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        yield tmp
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------ ingest
@@ -538,7 +553,8 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     profiles: dict = {}
     n_rows = source.metadata.num_rows
     # the previous slice is compressed and written in a helper thread while this one inverts
-    with (pq.ParquetWriter(out_path, schema, **_parquet_options(schema)) as writer,
+    with (_new_file(out_path) as out_tmp,
+          pq.ParquetWriter(out_tmp, schema, **_parquet_options(schema)) as writer,
           Background() as behind):
         for start in range(0, n_rows, INVERT_BATCH_ROWS):
             stop = min(start + INVERT_BATCH_ROWS, n_rows)
@@ -557,7 +573,8 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
                     sums.append(bin_sums(rows))
                     behind.submit(writer.write_table, rows.to_arrow().cast(schema))
     binned = average_bins(sums, inv, ids)
-    wh.STIFFNESS_10M.conform(binned).write_parquet(work / "derived" / "stiffness_10m.parquet")
+    with _new_file(work / "derived" / "stiffness_10m.parquet") as tmp:
+        wh.STIFFNESS_10M.conform(binned).write_parquet(tmp)
     summary = {"model_run_id": run_id, "key": key, "quality_counts": counts,
                "options": options.as_dict(), "model": model,
                "effects": [e.as_dict() for e in effects]}
@@ -913,8 +930,9 @@ def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpt
         worst = worst.with_columns(feature=pl.Series(list(label), dtype=pl.String),
                                    feature_distance_m=pl.Series(dist).fill_nan(None))
     ids = {"survey_id": cfg.survey_id, "line_id": cfg.line_id, "model_run_id": run_id}
-    wh.RESIDUALS.conform(res.with_columns(**{k: pl.lit(v) for k, v in ids.items()})
-                         ).write_parquet(work / "derived" / "residuals.parquet")
+    with _new_file(work / "derived" / "residuals.parquet") as tmp:
+        wh.RESIDUALS.conform(res.with_columns(**{k: pl.lit(v) for k, v in ids.items()})
+                             ).write_parquet(tmp)
     summary = {
         "model_run_id": run_id, "processing_key": inv["key"],
         "effects": [e.as_dict() for e in options.make_effects()],
@@ -1060,7 +1078,8 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
         paths["wheel_loads"] = [str(p) for p in parts]
     for name, df in tables.items():
         path = stage / f"{name}.parquet"
-        df.write_parquet(path)
+        with _new_file(path) as tmp:
+            df.write_parquet(tmp)
         paths[name] = str(path)
     return {"tables": paths, "key": inv["key"], "content_sha256": ing["content_sha256"],
             "survey_id": cfg.survey_id, "line_id": cfg.line_id,

@@ -226,3 +226,28 @@ def test_10m_bins_equal_a_direct_group_by_of_the_samples(clean20):
     assert binned["n_samples"].to_list() == direct["n"].to_list()
     for col in ("yr_mm", "P_kN", "KE_sample_mean_kN_per_mm"):
         np.testing.assert_allclose(binned[col].to_numpy(), direct[col].to_numpy(), rtol=1e-12)
+
+
+def test_rerun_into_a_published_work_folder_leaves_the_published_files_alone(tmp_path):
+    """Published tables are hard links to work-folder files: a step that re-writes its output
+    must make a new file, or the warehouse would change under its readers before the new
+    publication is complete (and the previous generation would be lost)."""
+    import hashlib
+
+    from pipeline.synth import synth_survey
+
+    folder = synth_survey(tmp_path / "in", km=1.0, seed=4, passes=False)
+    wh_dir, work = tmp_path / "wh", tmp_path / "work"
+    SurveyChain(simulate=False).run(folder, work, wh_dir)
+    entry = json.loads((wh_dir / "manifest.json").read_text())["surveys"][folder.name]
+    files = [wh_dir / f for name in ("stiffness", "stiffness_10m", "anomalies", "surveys")
+             for f in entry["files"][name]]
+    before = {f: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+    from pipeline.chain import ChainOptions, anomalies_step, assemble_step, invert_step
+
+    opts = ChainOptions(inversion="cubic")  # different rows, same work folder
+    invert_step(folder, work, opts)
+    anomalies_step(folder, work, opts)
+    assemble_step(folder, work, opts)
+    after = {f: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+    assert after == before
