@@ -704,17 +704,29 @@ def simulate_prepare_step(survey_dir: str | Path, work_dir: str | Path,
 
     folder = open_survey(survey_dir)
     work = Path(work_dir)
+    import pyarrow.parquet as pq
+
     from pipeline.vehicle import laws as wheel_laws
 
-    stiff = pl.read_parquet(work / "derived" / "stiffness.parquet",
-                            columns=["rail", "chainage_m", "KE_kN_per_mm", "speed_mps", "u_MPa"])
-    d = pl.read_parquet(work / "aligned" / "deflection.parquet", columns=["milepost"])
-    layout = sim.Layout(float(d["milepost"][0]) * M_PER_MI, folder.config.sign)
+    # Only the columns needed, a rail at a time: memory stays flat with the survey's length.
+    stiff_path = work / "derived" / "stiffness.parquet"
+    first = pq.ParquetFile(work / "aligned" / "deflection.parquet").read_row_group(
+        0, columns=["milepost"])
+    layout = sim.Layout(float(first.column("milepost")[0].as_py()) * M_PER_MI,
+                        folder.config.sign)
     geo_path = work / "aligned" / "geometry.parquet"
-    geometry = pl.read_parquet(geo_path) if geo_path.exists() else None
-    track = sim.build_track(stiff, geometry, layout)
-    constant_KE = float(stiff["KE_kN_per_mm"].drop_nulls().median())
+    geometry = pl.read_parquet(geo_path, columns=["milepost", "profile_left_mm",
+                                                  "profile_right_mm"]
+                               ) if geo_path.exists() else None
+    track = sim.build_track_from_parquet(stiff_path, geometry, layout)
+    del geometry
+    constant_KE = float(pl.scan_parquet(stiff_path).select(
+        pl.col("KE_kN_per_mm").drop_nulls().median()).collect().item())
     vehicle, laws = simulation_setup(folder, options)
+    # the measured case's u1(x) only for the cubic spring law (case_laws reads it then only)
+    needs_u = any(e.name == "cubic_foundation" for e in options.make_effects())
+    stiff = pl.read_parquet(stiff_path, columns=["rail", "chainage_m", "u_MPa"]
+                            ) if needs_u else None
     # Spring laws with track fields (cubic_foundation, void) replace the linear law per case.
     cases = wheel_laws.case_laws(options.make_effects(), stiff, track, constant_KE, layout,
                                  EI_Nm2=folder.config.rail.EI_Nm2,
@@ -724,10 +736,13 @@ def simulate_prepare_step(survey_dir: str | Path, work_dir: str | Path,
     track = cases["measured"].track
     constant_KE = float(cases["constant"].track.KE_left_kN_per_mm[0])
     track_path = work / "derived" / "track"
-    sim.save_track(track_path, track, layout, sim.speed_profile(stiff), constant_KE)
+    sim.save_track(track_path, track, layout, sim.speed_profile_from_parquet(stiff_path),
+                   constant_KE)
     for case, c in cases.items():
         wheel_laws.save_laws(track_path / f"laws-{case}", c.laws)
-    info = sim.save_plan(vehicle, track_path, cases["measured"].laws, CHUNK_M)
+    measured_laws = cases["measured"].laws
+    del cases, track, stiff  # the plan reads the saved (memory-mapped) track
+    info = sim.save_plan(vehicle, track_path, measured_laws, CHUNK_M)
     n = info["n_chunks"]
     batches = [list(range(i, min(i + CHUNKS_PER_BATCH, n)))
                for i in range(0, n, CHUNKS_PER_BATCH)]
@@ -1129,6 +1144,7 @@ DIAGNOSE_CORR = 0.9  # sensitivity columns correlating above this: not identifia
 DIAGNOSE_TOUCH = 0.05  # a sample whose prediction the fit moves by more (noise-floor units)
 DIAGNOSE_GN_STEPS = 2  # Gauss-Newton refits (each one evaluation) after the probes
 DIAGNOSE_REFINE = 2  # the winner's further iterations (fresh sensitivities) before adding it
+DIAGNOSE_TRUST = 8.0  # a Gauss-Newton step moves each parameter at most this many probe steps
 _INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params")
 
 
@@ -1369,8 +1385,8 @@ def _diag_fit(cand, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray, v: np.nd
         return J
 
     def gn_step(em) -> np.ndarray:
-        """One bounded Gauss-Newton step in a trust region of 4 probe steps per parameter."""
-        step = 4.0 * np.abs(cand.x_probe - cand.x_baseline)
+        """One bounded Gauss-Newton step in a trust region of 8 probe steps per parameter."""
+        step = DIAGNOSE_TRUST * np.abs(cand.x_probe - cand.x_baseline)
         lo, hi = np.maximum(cand.lo, em.x0 - step), np.minimum(cand.hi, em.x0 + step)
         trial = dg.Emulator(em.r0, em.J, em.x0, lo, hi)
         return cand.snap(dg.fit_fold(trial, v, np.ones(z_cur.size, bool)))

@@ -56,8 +56,46 @@ class Layout:
 
 def _resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
     ok = np.isfinite(x) & np.isfinite(y)
-    order = np.argsort(x[ok])
-    return np.interp(grid, x[ok][order], y[ok][order])
+    x, y = x[ok], y[ok]
+    if x.size > 1 and not (np.diff(x) >= 0).all():  # a run is in chainage order: rarely sorts
+        order = np.argsort(x, kind="stable")
+        x, y = x[order], y[order]
+    return np.interp(grid, x, y)
+
+
+def _rail_columns(path: Path, rail: str, columns: list[str]) -> pl.DataFrame:
+    """Some columns of one rail of a stiffness Parquet file (only those are read)."""
+    return pl.scan_parquet(path).filter(pl.col("rail") == rail).select(columns).collect()
+
+
+def build_track_from_parquet(path: Path, geometry: pl.DataFrame | None, layout: Layout,
+                             *, dx_m: float = DX_M, smooth_m: float = SMOOTH_M) -> Track:
+    """``build_track`` from a published-shape stiffness file, one rail's chainage and KE at a
+    time: the survey's whole stiffness table is never in memory (1000 km: 8 M rows)."""
+    lo = pl.scan_parquet(path).select(pl.col("chainage_m").min().alias("lo"),
+                                      pl.col("chainage_m").max().alias("hi")).collect()
+    x0, x1 = float(lo["lo"][0]), float(lo["hi"][0])
+    grid = x0 + dx_m * np.arange(int(np.floor((x1 - x0) / dx_m)) + 1)
+    ke = {}
+    for rail in ("L", "R"):
+        part = _rail_columns(path, rail, ["chainage_m", "KE_kN_per_mm"])
+        raw = _resample(part["chainage_m"].to_numpy(),
+                        part["KE_kN_per_mm"].to_numpy().astype(float), grid)
+        del part
+        ke[rail] = smooth_stiffness(raw, dx_m, smooth_m)
+    prof = {"L": np.zeros(grid.size), "R": np.zeros(grid.size)}
+    if geometry is not None and geometry.height > 1:
+        gx = layout.chainage(geometry["milepost"].to_numpy())
+        for rail, side in (("L", "left"), ("R", "right")):
+            prof[rail] = _resample(gx, geometry[f"profile_{side}_mm"].to_numpy().astype(float),
+                                   grid)
+    return Track(x0, dx_m, ke["L"], ke["R"], prof["L"], prof["R"])
+
+
+def speed_profile_from_parquet(path: Path, smooth_m: float = 50.0) -> tuple[np.ndarray, ...]:
+    """``speed_profile`` reading only the left rail's chainage and speed."""
+    return speed_profile(_rail_columns(path, "L", ["rail", "chainage_m", "speed_mps"]),
+                         smooth_m)
 
 
 def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: Layout,
