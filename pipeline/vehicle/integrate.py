@@ -79,7 +79,6 @@ STABILITY = 0.9  # fraction of the RK4 stability limit used
 N_REFINE = 4  # sub-steps of a step whose error estimate is too large
 N_REFINE_CONTACT = 16  # sub-steps of a step in which a wheel loses or regains contact
 STEP_TOL_N = 20.0  # local error tolerance of a step, as a force (N); see error_weights
-FRACTION_MIN = 0.02  # a step this much (relative) larger is worth reading outputs between steps
 LP_PAD = 15  # odd-extension length of the low-pass, as scipy's sosfiltfilt for two sections
 
 
@@ -331,13 +330,12 @@ def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _run_one(y0, xb, h, nsteps, nsub, spo, nout, veh, off, T, x0, idx, vconst, vx0, vidx, vtab,
-             ctl, F, C, beta, wedge, wtol, nref, lp, Qout, Sout, store):  # fmt: skip
+def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F,
+             C, beta, wedge, wtol, nref, lp, Qout, Sout, store):  # fmt: skip
     """One chunk: RK4 steps of ``h`` from ``y0`` at ``xb``; returns the number of steps refined.
 
     ``lp`` (``lowpass_coefficients``; empty: off): the wheel loads of every step are kept and
-    low-passed (``_filtfilt``) before they are sampled every ``nsub`` steps (no aliasing), or,
-    where ``nsub`` is 0, every ``spo`` steps (a fraction: read between steps, ``nout`` outputs).
+    low-passed (``_filtfilt``) before they are sampled every ``nsub`` steps (no aliasing).
 
     Each step is checked before it is accepted: its last stage ``k4`` against the derivative at
     the new state ``k5`` (which is the next step's first stage, so the check is free) gives
@@ -407,19 +405,19 @@ def _run_one(y0, xb, h, nsteps, nsub, spo, nout, veh, off, T, x0, idx, vconst, v
         if filt:
             Rq[pad + s + 1] = Qk
             dts[s] = h / vm
-        if nsub > 0 and (s + 1) % nsub == 0:
+        if (s + 1) % nsub == 0:
             j = (s + 1) // nsub
             if not filt:
                 Qout[:, j] = Qk
             if store:
                 Sout[:, j] = y
     if filt and nsteps > 0:
-        _filtfilt(lp, Rq, pad, dts, nsub, spo, nout, Qout)
+        _filtfilt(lp, Rq, pad, dts, nsub, Qout)
     return refined
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _filtfilt(lp, X, p, dts, nsub, spo, nout, Qout):
+def _filtfilt(lp, X, p, dts, nsub, Qout):
     """``scipy.signal.sosfiltfilt`` of the loads in ``X[p:-p]`` (N, 8), in place, with the
     kernel's filter ``lp``, sampled every ``nsub``-th into ``Qout`` (8, .): odd extension into
     the ``p`` (``LP_PAD``) rows at both ends, forward pass from rest at the first padded value,
@@ -444,21 +442,9 @@ def _filtfilt(lp, X, p, dts, nsub, spo, nout, Qout):
     _lp_sections(lp, dt[E - 2], c)
     _lp_rest(c, X, E - 1, z)
     _lp_pass(lp, X, dt, E - 2, -1, -1, c, z)  # backward, from rest at the last forward output
-    if nsub > 0:
-        for i in range(0, N, nsub):
-            for w in range(8):
-                Qout[w, i // nsub] = X[p + i, w]
-        return
-    # ``spo`` steps per output, a fraction: read the filtered loads between steps, linearly
-    # (they are band-limited to 25 Hz at a step rate over 500 Hz: the reading error is below
-    # 3e-4 of the 25 Hz content)
-    for j in range(nout):
-        pos = j * spo
-        i = min(int(pos), N - 2)
-        t = pos - i
+    for i in range(0, N, nsub):
         for w in range(8):
-            a = X[p + i, w]
-            Qout[w, j] = a + t * (X[p + i + 1, w] - a)
+            Qout[w, i // nsub] = X[p + i, w]
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
@@ -518,12 +504,11 @@ def _lp_rest(c, X, e, z):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def run_chunks(y0, x_begin, h, nsteps, nsub, spo, nout, veh, off, T, x0, idx, vconst, vx0, vidx,
-               vtab, ctl, F, C, beta, wedge, wtol, nref, lp, store):  # fmt: skip
+def run_chunks(y0, x_begin, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl,
+               F, C, beta, wedge, wtol, nref, lp, store):  # fmt: skip
     """Integrate a batch of B chunks; chunk b starts at ``x_begin[b]`` from state ``y0[b]`` (38,)
-    and takes ``nsteps[b]`` RK4 steps of ``h[b]`` m, recording ``nout[b]`` outputs, every
-    ``nsub[b]``-th step (loads low-passed at every step first when ``lp`` is not empty; with
-    ``lp``, ``nsub`` 0 reads the loads every ``spo[b]`` steps, a fraction: see ``_run_one``).
+    and takes ``nsteps[b]`` RK4 steps of ``h[b]`` m, recording every ``nsub[b]``-th (loads
+    low-passed at every step first when ``lp`` is not empty, see ``_run_one``).
 
     The other arguments are ``Kernel.args()``. Returns wheel loads Q (B, 8, n_max) in N,
     states (B, 38, n_max) when ``store`` (else (B, 38, 1)), entries past a chunk's own length
@@ -532,14 +517,14 @@ def run_chunks(y0, x_begin, h, nsteps, nsub, spo, nout, veh, off, T, x0, idx, vc
     B = y0.shape[0]
     n_max = 0
     for b in range(B):
-        n_max = max(n_max, nout[b])
+        n_max = max(n_max, nsteps[b] // nsub[b] + 1)
     Q = np.full((B, 8, n_max), np.nan)
     S = np.full((B, N_Y, n_max if store else 1), np.nan)
     refined = np.zeros(B, dtype=np.int64)
     for b in range(B):
-        refined[b] = _run_one(y0[b], x_begin[b], h[b], nsteps[b], nsub[b], spo[b], nout[b],
-                              veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, beta,
-                              wedge, wtol, nref, lp, Q[b], S[b], store)  # fmt: skip
+        refined[b] = _run_one(y0[b], x_begin[b], h[b], nsteps[b], nsub[b], veh, off, T, x0,
+                              idx, vconst, vx0, vidx, vtab, ctl, F, C, beta, wedge, wtol, nref,
+                              lp, Q[b], S[b], store)  # fmt: skip
     return Q, S, refined
 
 
@@ -697,10 +682,9 @@ def default_overlap_s(params: VehicleParams, KE_N_per_m: float, decay: float = 1
 class ChunkPlan:
     """How a survey is cut: output grid ``x_m`` and, per chunk c, the output indices it starts
     at (``i_begin``, static start), keeps from (``i_keep``) to (``i_end``, inclusive) and stops
-    at (``i_stop`` >= ``i_end``: a tail for the low-pass), its step ``h_m`` (m), ``spo`` steps
-    per output sample (``nsub`` the same as an integer; 0 where ``spo`` is a fraction, which
-    only low-passed plans use), ``nsteps`` in all; ``lowpass_hz``: wheel loads low-passed at
-    the step resolution before they are sampled on ``x_m`` (None: raw)."""
+    at (``i_stop`` >= ``i_end``: a tail for the low-pass), its step ``h_m`` (m), ``nsub`` steps
+    per output sample, ``nsteps`` in all; ``lowpass_hz``: wheel loads low-passed at the step
+    resolution before they are sampled on ``x_m`` (None: raw)."""
 
     x_m: np.ndarray
     i_begin: np.ndarray
@@ -714,24 +698,14 @@ class ChunkPlan:
     step_tol_N: float = STEP_TOL_N
     lowpass_hz: float | None = None
     KE_hi_N_per_m: float | None = None  # stiffest contact of the whole track (error weights)
-    spo: np.ndarray | None = None  # steps per output (None: nsub)
 
     @property
     def n_chunks(self) -> int:
         return self.i_begin.size
 
     @property
-    def steps_per_output(self) -> np.ndarray:
-        return self.nsub.astype(np.float64) if self.spo is None else self.spo
-
-    @property
-    def n_out(self) -> np.ndarray:
-        return self.i_stop - self.i_begin + 1
-
-    @property
     def nsteps(self) -> np.ndarray:
-        frac = np.ceil((self.n_out - 1) * self.steps_per_output - 1e-9).astype(np.int64)
-        return np.where(self.nsub > 0, (self.n_out - 1) * self.nsub, frac)
+        return (self.i_stop - self.i_begin) * self.nsub
 
 
 def plan_chunks(
@@ -775,19 +749,12 @@ def plan_chunks(
         tail = int(math.ceil(LOWPASS_TAIL_S * v_hi / output_dx_m))
         i_stop = np.minimum(n - 1, i_end + tail)
     nsub = np.empty(i_keep.size, dtype=np.int64)
-    spo = np.empty(i_keep.size)
     for c in range(i_keep.size):
         v_lo = speed_range(speed_mps, x[i_begin[c]], x[i_stop[c]])[0]
-        r = output_dx_m / (v_lo * dt)  # steps per output at the largest stable step
-        nsub[c] = max(1, int(math.ceil(r - 1e-9)))
-        spo[c] = nsub[c]
-        # Low-passed loads can be read between steps: take the largest step rather than round
-        # it down to a divisor of the output spacing (up to 1/nsub fewer steps, ~10 % at 17 m/s)
-        if lowpass_hz is not None and r > 1.0 and nsub[c] - r > FRACTION_MIN * r:
-            nsub[c], spo[c] = 0, r
+        nsub[c] = max(1, int(math.ceil(output_dx_m / (v_lo * dt) - 1e-9)))
     return ChunkPlan(
-        x, i_begin, i_keep, i_end, i_stop, output_dx_m / spo, nsub, dt, float(overlap_m),
-        step_tol_N, lowpass_hz, KE_hi, spo,
+        x, i_begin, i_keep, i_end, i_stop, output_dx_m / nsub, nsub, dt, float(overlap_m),
+        step_tol_N, lowpass_hz, KE_hi,
     )  # fmt: skip
 
 
@@ -824,17 +791,12 @@ def run_batch(
     y0 = np.stack([k.model.static_state(float(xi))[:N_Y] for xi in xb])
     KE_hi = plan.KE_hi_N_per_m or max_tangent_stiffness(track, laws, params)
     wtol = error_weights(params, KE_hi) / plan.step_tol_N  # one tolerance over the whole plan
-    if store_states and (plan.nsub[sel] == 0).any():
-        raise ValueError("store_states needs steps that divide the output spacing: plan "
-                         "without lowpass_hz")
     Q, S, refined = run_chunks(
         y0,
         xb,
         plan.h_m[sel],
         plan.nsteps[sel],
         plan.nsub[sel],
-        plan.steps_per_output[sel],
-        plan.n_out[sel],
         *k.args(),
         wtol,
         np.array([N_REFINE, N_REFINE_CONTACT]),
