@@ -23,7 +23,6 @@ import json
 import math
 import re
 import shutil
-from html.parser import HTMLParser
 from pathlib import Path
 
 import duckdb
@@ -31,6 +30,7 @@ import numpy as np
 import polars as pl
 import pytest
 from PIL import Image
+from report_page import _parse, _sql  # tests/report_page.py
 
 from pipeline.chain import ChainOptions, SurveyChain, assemble_step, diagnose_step
 from pipeline.lab.compare import worst_stretches
@@ -45,65 +45,6 @@ from trackstiff.cli import main
 SURVEY = "LAB"
 LAB_SECTIONS = ("model-fit", "diagnosis", "added-variable", "error-history")
 PNG_PREFIX = "data:image/png;base64,"
-
-
-class Page(HTMLParser):
-    """Every tag's attributes, the ids, images by enclosing section, table cells by table id."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.tags: list[tuple[str, dict]] = []
-        self.ids: set[str] = set()
-        self.images: dict[str | None, list[str]] = {}
-        self.tables: dict[str | None, list[list[str]]] = {}
-        self.section = self.table = None
-        self.cell: list[str] | None = None
-        self.in_body = False
-
-    def handle_starttag(self, tag, attrs):
-        a = dict(attrs)
-        self.tags.append((tag, a))
-        self.ids |= {a["id"]} if "id" in a else set()
-        if tag == "section":
-            self.section = a.get("id")
-        elif tag == "img":
-            self.images.setdefault(self.section, []).append(a.get("src", ""))
-        elif tag == "table":
-            self.table = a.get("id")
-            self.tables.setdefault(self.table, [])
-        elif tag == "tbody":
-            self.in_body = True
-        elif tag == "tr" and self.in_body:
-            self.tables[self.table].append([])
-        elif tag == "td":
-            self.cell = []
-
-    def handle_endtag(self, tag):
-        if tag == "td" and self.cell is not None:
-            self.tables[self.table][-1].append("".join(self.cell).strip())
-            self.cell = None
-        elif tag == "tbody":
-            self.in_body = False
-        elif tag == "section":
-            self.section = None
-
-    def handle_data(self, data):
-        if self.cell is not None:
-            self.cell.append(data)
-
-
-def _parse(path: Path) -> Page:
-    page = Page()
-    page.feed(path.read_text(encoding="utf-8"))
-    return page
-
-
-def _sql(wh: Path, q: str, params: list | None = None) -> list[tuple]:
-    con = duckdb.connect(str(wh / "trackstiff.duckdb"), read_only=True)
-    try:
-        return con.sql(q, params=params).fetchall()
-    finally:
-        con.close()
 
 
 def _text(html_text: str, section: str) -> str:
