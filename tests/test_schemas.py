@@ -25,7 +25,8 @@ def test_arrow_schema_keeps_not_null_and_units():
 def test_every_column_with_a_unit_says_it_in_its_name_or_unit():
     for table in WAREHOUSE_TABLES.values():
         for col in table.columns:
-            unit_column = "unit" in table.names and col.name in ("value", "threshold")
+            unit_column = "unit" in table.names and col.name in (
+                "value", "threshold", "measured", "predicted", "residual")  # unit per row
             if col.dtype.startswith("f") and col.name != "geometry_corr" and not unit_column:
                 assert col.unit, f"{table.name}.{col.name} has no unit"
 
