@@ -1143,7 +1143,7 @@ DIAGNOSE_MAX_STEPS = 3
 DIAGNOSE_CORR = 0.9  # sensitivity columns correlating above this: not identifiable
 DIAGNOSE_TOUCH = 0.05  # a sample whose prediction the fit moves by more (noise-floor units)
 DIAGNOSE_GN_STEPS = 2  # Gauss-Newton refits (each one evaluation) after the probes
-DIAGNOSE_REFINE = 2  # the winner's further iterations (fresh sensitivities) before adding it
+DIAGNOSE_REFINE = 1  # a screen passer's further iterations (fresh sensitivities) to confirm it
 DIAGNOSE_TRUST = 8.0  # a Gauss-Newton step moves each parameter at most this many probe steps
 _INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params")
 
@@ -1218,6 +1218,7 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
 # so KE(x) there is the supported track's Winkler stiffness the void law expects, and the
 # passes' h there is predicted with the same basin at the pass's load.
 VOID_U_GRID_MPA = np.geomspace(1.0, 400.0, 48)
+VOID_REACH_M = 15.0  # a void is judged on the samples within this of its interval (a car length)
 
 
 def _void_intervals(folder: SurveyFolder, void) -> list[tuple[float, float]]:
@@ -1420,7 +1421,7 @@ def _diag_fit(cand, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray, v: np.nd
 
 
 def _diag_confirm(t: _Tried, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray,
-                  v: np.ndarray, folds) -> _Tried | str:
+                  v: np.ndarray, folds, workers: int = 2) -> _Tried | str:
     """The held-out verdict from the model itself: each fold's test blocks predicted by a run
     of the model at that fold's fitted parameters (snapped; the emulator only chose them)."""
     from pipeline.errors import TrackstiffError
@@ -1428,16 +1429,23 @@ def _diag_confirm(t: _Tried, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray,
 
     if t.confirmed:
         return t
+    from concurrent.futures import ThreadPoolExecutor
+
     xs = np.array([t.cand.snap(x) for x in dg.fold_parameters(t.em, v, folds)])
-    r_fold = []
-    n = 0
-    for x in xs:
+
+    def run(x: np.ndarray) -> np.ndarray | str:
         try:
             r = evaluate(tuple([*t.specs, t.cand.spec(x)])) * inv_sigma
         except (TrackstiffError, MemoryError, ValueError, FloatingPointError) as exc:
             return f"the model failed at {t.cand.spec(x)}: {exc}"
-        n += 1
-        r_fold.append(np.where(np.isfinite(r), r, z_cur))
+        return np.where(np.isfinite(r), r, z_cur)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:  # the kernels release the GIL
+        r_fold = list(pool.map(run, xs))
+    failed = [r for r in r_fold if isinstance(r, str)]
+    if failed:
+        return failed[0]
+    n = len(xs)
     held = dg.heldout(z_cur, t.em, v, folds, x_fold=xs, r_fold=r_fold)
     import dataclasses
 
@@ -1470,8 +1478,8 @@ def _diag_groups(res: pl.DataFrame, folds) -> _Groups:
 
 
 def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.ndarray,
-                z_cur: np.ndarray, groups: _Groups, folds, n_boot: int, seed: int
-                ) -> list[dict]:
+                z_cur: np.ndarray, groups: _Groups, folds, n_boot: int, seed: int,
+                screen: bool = False, local: dict | None = None) -> list[dict]:
     """Verdicts of one step. Each candidate is judged per compared source (a pass, a
     validation run) with one block bootstrap shared by all sources: it passes where the
     reduction on its best source clears ``threshold_pct`` after Holm over every candidate and
@@ -1485,9 +1493,10 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
     G, K = len(groups.names), groups.n_blocks
     stats_ = []
     for t in tried:
-        # judged on the samples it changes: a local effect (voids) is not drowned by the
-        # kilometres it leaves alone
-        vt = np.where(np.abs(t.column) > DIAGNOSE_TOUCH, v, 0.0)
+        # a local effect (voids) is judged near where it acts, fixed before any fit, so that
+        # it is not drowned by the kilometres it leaves alone; every other on all samples
+        near = (local or {}).get(t.cand.effect)
+        vt = v if near is None else np.where(near, v, 0.0)
         sb = dg.group_block_sums(vt * z_cur ** 2, groups.block, groups.index, G, K)
         sa = dg.group_block_sums(vt * t.held.r_after ** 2, groups.block, groups.index, G, K)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -1522,8 +1531,10 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
             why.append(f"clearly worse on {', '.join(worse)}")
         if not stable:
             why.append("not stable across folds")
-        if on_bound:
+        if on_bound and not screen:  # the screen's fit may still be on its way
             why.append(f"fit on the bound of {', '.join(on_bound)} (implausible)")
+        if not on_g.any() or not np.any(np.abs(t.column[on_g]) > DIAGNOSE_TOUCH):
+            why = ["its fit changes no prediction (it stays at the baseline)"]
         out.append({"tried": t, "source": groups.names[g], "group": g,
                     "p": float(p[g]), "p_holm": float(p_adj_all[i, g]),
                     "ci": (float(lo_ci), float(hi_ci)), "reduction_pct": float(red[g]),
@@ -1569,8 +1580,9 @@ def _diag_row(j: dict, step: int, threshold_pct: float, res: pl.DataFrame,
         verdict, note = "missing", None
     else:
         verdict, note = "not_supported", "; ".join(j["why"])
-    where = (f"judged on {j['source']} ({j['touched_pct']:.0f} % of its samples changed); "
-             f"all sources together {j['combined_pct']:.1f} %")
+    part = "" if j["touched_pct"] > 99.5 else f" ({j['touched_pct']:.1f} % of it, near the " \
+        "intervals)"
+    where = f"judged on {j['source']}{part}; all sources together {j['combined_pct']:.1f} %"
     note = f"{note}; {where}" if note else where
     if t.note:
         note = f"{note}; {t.note}"
@@ -1595,7 +1607,7 @@ def _unavailable_row(cand, step: int, threshold_pct: float, lacking: list[str]) 
             "validation": "a validation run", "passes": "an extra pass"}
     return {"step": step, "effect": cand.effect, "params": "{}", "spec": cand.effect,
             "threshold_pct": threshold_pct, "verdict": "not_supported", "evaluations": 0,
-            "note": "not tried: the survey has no " + ", ".join(what[n] for n in lacking)}
+            "note": "not tried: needs " + ", ".join(what[n] for n in lacking)}
 
 
 def _diag_covariates(work: Path, res: pl.DataFrame) -> dict[str, np.ndarray]:
@@ -1663,6 +1675,12 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     groups = _diag_groups(base, folds)
     vehicle = read_vehicle_toml(folder.vehicle_toml)
     have = _survey_has(folder, work, base)
+    local = {}  # effect -> the rows it is judged on (local effects only)
+    if "void_intervals" in have:
+        reach = VOID_REACH_M / M_PER_MI
+        spans = [(lo - reach, hi + reach)
+                 for lo, hi in _void_intervals(folder, make_effects(["void"])[0])]
+        local["void"] = _inside(base["milepost"].to_numpy(), spans)
     current = [e for e in options.effects]
     present = {parse_name(e) for e in current}
     remaining = [c for c in catalogue(vehicle.c_t, vehicle.c_s) if c.effect not in present
@@ -1688,38 +1706,34 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
                 c, evaluate, zc, inv_sigma, v, folds, list(cur), n_boot, seed), usable))
         tried = [t for t in outcome if isinstance(t, _Tried)]
         n_eval += sum(t.evaluations for t in tried)
-        judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed)
-        # the screen's passers: refine (fresh sensitivities), then confirm with model runs
-        # at every fold's fitted parameters, and judge the step again on those
-        if any(j["pass"] for j in judged):
+        judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed,
+                             screen=True, local=local)
+        # the screen's passers: refine (fresh sensitivities), then confirm with model runs at
+        # every fold's fitted parameters, and judge the step again on those
+        passers = [j["tried"] for j in judged if j["pass"]]
+        if passers:
             def confirm(t: _Tried, zc=z, cur=tuple(current)) -> _Tried | str:
                 if t.cand.knobs:
                     fine = _diag_try(t.cand, evaluate, zc, inv_sigma, v, folds, list(cur),
                                      n_boot, seed, refine=DIAGNOSE_REFINE)
                     t = fine if isinstance(fine, _Tried) else t
-                return _diag_confirm(t, evaluate, zc, inv_sigma, v, folds)
+                return _diag_confirm(t, evaluate, zc, inv_sigma, v, folds, workers)
 
-            # best screen result first; stop at the first one confirmed (the others are
-            # tried again in the next step, against the model with it added)
-            passers = sorted((j for j in judged if j["pass"]),
-                             key=lambda j: -j["combined_pct"])
-            for j in passers:
-                t = j["tried"]
-                sure = confirm(t)
-                if isinstance(sure, str):
-                    t.note = sure
-                    continue
-                n_eval += sure.evaluations - t.evaluations
-                tried = [sure if u is t else u for u in tried]
-                judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot,
-                                     seed)
-                if any(k["pass"] and k["tried"] is sure for k in judged):
-                    break
-            for j in judged:
-                if j["pass"] and not j["tried"].confirmed:
-                    j["pass"] = False
-                    j["why"].append("passed the screen but was not confirmed by model runs "
-                                    "(another candidate was, or the runs failed)")
+            with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+                sure = list(pool.map(confirm, passers))
+            for t, c in zip(passers, sure, strict=True):
+                if isinstance(c, str):
+                    t.note = c
+                else:
+                    n_eval += c.evaluations - t.evaluations
+            swap = {id(t): c for t, c in zip(passers, sure, strict=True) if isinstance(c, _Tried)}
+            tried = [swap.get(id(t), t) for t in tried]
+        judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed,
+                             local=local)
+        for j in judged:
+            if j["pass"] and not j["tried"].confirmed:
+                j["pass"] = False
+                j["why"].append("could not be confirmed by model runs")
         step_rows = [_diag_row(j, step, threshold_pct, base, inv_sigma, z) for j in judged]
         step_rows += [{**_unavailable_row(c, step, threshold_pct, []), "note": why}
                       for c, why in zip(usable, outcome, strict=True) if isinstance(why, str)]

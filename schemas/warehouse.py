@@ -261,8 +261,67 @@ RESIDUALS = Table(
     ),
 )
 
+DIAGNOSIS = Table(
+    "diagnosis",
+    partition_by=PARTS,
+    description="`trackstiff diagnose`: one row per candidate effect the model run lacks, "
+    "judged by the held-out error reduction on contiguous milepost blocks (docs/lab.md). RMSEs "
+    "without a unit are over the channels of the run it is judged on, in noise-floor units "
+    "(1.0 = each channel at its measured noise floor); the *_h_mm and *_Q_kN ones are per "
+    "channel kind over every run.",
+    columns=(
+        _SID,
+        _LID,
+        _RUN,
+        Column("step", dtype="i64",
+               description="forward-stepwise round (0 = against the model run as published)"),
+        Column("effect", dtype="str", description="catalogue effect tried"),
+        Column("params", dtype="str", description="fitted parameters on all blocks, JSON"),
+        Column("spec", dtype="str", description="effect spec to add it (trackstiff run "
+               "--effects)"),
+        Column("source", dtype="str", nullable=True,
+               description="the compared run it is judged on (its best: passes/<id> or "
+               "validation/<id>)"),
+        Column("heldout_rmse_before", unit="noise floor", nullable=True,
+               description="held-out RMSE of that run's channels, current model "
+               "(multiples of each channel's noise floor)"),
+        Column("heldout_rmse_after", unit="noise floor", nullable=True,
+               description="the same with the candidate fitted on the fit blocks"),
+        Column("reduction_pct", unit="%", nullable=True,
+               description="100 (1 - after / before)"),
+        Column("ci_low_pct", unit="%", nullable=True,
+               description="block-bootstrap lower bound of the reduction at the Holm level"),
+        Column("ci_high_pct", unit="%", nullable=True,
+               description="block-bootstrap upper bound of the reduction at the Holm level"),
+        Column("p_value", unit="1", nullable=True,
+               description="bootstrap p of 'reduction <= threshold_pct'"),
+        Column("p_holm", unit="1", nullable=True,
+               description="Holm-adjusted p over the step's candidates and sources"),
+        Column("threshold_pct", unit="%", description="practical threshold the bound must clear"),
+        Column("combined_reduction_pct", unit="%", nullable=True,
+               description="held-out reduction over every compared run together (each run "
+               "weighs the same); ranks the candidates that pass"),
+        Column("fold_reduction_min_pct", unit="%", nullable=True,
+               description="smallest reduction over the folds (stability)"),
+        Column("heldout_rmse_before_h_mm", unit="mm", nullable=True,
+               description="held-out RMSE of the passes' h before"),
+        Column("heldout_rmse_after_h_mm", unit="mm", nullable=True,
+               description="held-out RMSE of the passes' h after"),
+        Column("heldout_rmse_before_Q_kN", unit="kN", nullable=True,
+               description="held-out RMSE of the validation wheel loads before"),
+        Column("heldout_rmse_after_Q_kN", unit="kN", nullable=True,
+               description="held-out RMSE of the validation wheel loads after"),
+        Column("verdict", dtype="str", allowed=("missing", "not_supported", "not_identifiable"),
+               description="missing | not_supported | not_identifiable"),
+        Column("note", dtype="str", nullable=True,
+               description="why: failed test, look-alike candidate and the run that would "
+               "separate them, or what the survey lacks"),
+        Column("created_at", dtype="ts", description="UTC"),
+    ),
+)
+
 WAREHOUSE_TABLES = {
     t.name: t
     for t in (SURVEYS, STIFFNESS, STIFFNESS_10M, REJECTED, TAG_FIT, GEOMETRY_ALIGNED,
-              FEATURES_ALIGNED, MODEL_RUNS, WHEEL_LOADS, ANOMALIES, RESIDUALS)
+              FEATURES_ALIGNED, MODEL_RUNS, WHEEL_LOADS, ANOMALIES, RESIDUALS, DIAGNOSIS)
 }

@@ -312,7 +312,17 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     opts = json.loads((work / "compare.json").read_text())["options"]
     options = ChainOptions(opts["inversion"], tuple(opts["effects"]), opts["y_c_mm"])
     quiet = args.json or args.quiet
+    tried = None
+    if args.candidates:
+        from pipeline.effects import available
+
+        tried = tuple(_effects(args.candidates))
+        unknown = [c for c in tried if c not in available()]
+        if unknown:
+            raise TrackstiffError(f"--candidates: unknown effect {unknown[0]!r} (available: "
+                                  f"{', '.join(available())})")
     summary = diagnose_step(entry["source_dir"], work, options, seed=args.seed,
+                            candidates=tried,
                             progress=None if quiet else (lambda m: print(m, file=sys.stderr)))
     staged = assemble_step(entry["source_dir"], work, options)
     staged["tables"]["diagnosis"] = str(work / "derived" / "diagnosis.parquet")
@@ -428,6 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
     _warehouse_arg(p)
     p.add_argument("--json", action="store_true", help="print the diagnosis rows as JSON")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    p.add_argument("--candidates", default=None,
+                   help="comma-separated effects to try (default: every one the model lacks)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_diagnose)
 

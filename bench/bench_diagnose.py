@@ -1,0 +1,261 @@
+"""Benchmark of ``trackstiff diagnose``: the confusion matrix over hidden effects and clean
+seeds, the error staircase, and timings. Prints Markdown (date, machine).
+
+    .venv/bin/python bench/bench_diagnose.py [--km 4] [--out /tmp/bench_diagnose]
+        [--only cubic_foundation,void] [--clean 10] [--timing-km 12] [--no-matrix]
+
+Each case: a synthetic survey (``pipeline.synth``, validation run and extra pass, seeded
+parameters spread over their ranges), the chain (ingest, align, invert, track, compare), then
+``chain.diagnose_step``. Targets (docs/lab.md): each hidden effect named ``missing`` and first in
+>= 17 of 18 cases; once added, the held-out RMSE of the channels it touches falls >= 50 % or to
+within 1.25x the measured noise floor; at most one ``missing`` over the 10 clean seeds; 12 km
+diagnosed in <= 120 s. Slow (tens of minutes): not in CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import re
+import shutil
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from pipeline import chain  # noqa: E402
+from pipeline.synth import synth_survey  # noqa: E402
+
+# hidden effect -> three parameter sets over its range (synth names), and survey options
+CASES: dict[str, list[dict]] = {
+    "rail_profile": [{}, {}, {}],
+    "dynamic_load": [{}, {}, {}],
+    "cubic_foundation": [{"y_c": 3.0}, {"y_c": 5.0}, {"y_c": 8.0}],
+    "void": [{"g": 0.8}, {"g": 1.5}, {"g": 3.0}],
+    # the synth's default draw (c_t0 = the car's 6e4 N s/m, n 0.5-1.5) moves the 25 Hz wheel
+    # loads by 0.01-0.03 kN RMS, far under their 0.6 kN noise floor: no measurement here can
+    # see it. These cover the upper half of c_t0's range instead (docs/lab.md).
+    "track_damping": [{"c_t0": 1.5e5, "n": 0.5}, {"c_t0": 3e5, "n": 1.0},
+                      {"c_t0": 6e5, "n": 1.5}],
+    "friction_wedge": [{"mu_w": 0.05, "c_s": 0.0}, {"mu_w": 0.10, "c_s": 6e3},
+                       {"mu_w": 0.15, "c_s": 1.2e4}],
+}
+LOAD_CHANNELS = {"dynamic_load", "rail_profile", None}  # no extra rides needed for these
+TOUCHES = {"rail_profile": ("h",), "dynamic_load": ("h",), "cubic_foundation": ("h", "Q"),
+           "void": ("h", "Q"), "track_damping": ("Q",), "friction_wedge": ("Q",)}
+
+
+def machine() -> str:
+    cpu = "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.node()}, {os.cpu_count()} cores, {cpu}, Python {platform.python_version()}"
+
+
+def void_intervals_to_toml(root: Path, truth: dict) -> None:
+    """Give the survey its void intervals (the stretches a user suspects of hanging ties):
+    ``[trackstiff.void] intervals`` from the truth, gaps left to the fit."""
+    iv = truth["hidden_effect"]["params"].get("intervals") or []
+    rows = [[round(f["milepost_start"], 6), round(f["milepost_end"], 6)] for f in iv]
+    text = (root / "survey.toml").read_text()
+    text = re.sub(r"\n\[trackstiff\.void\][^\[]*", "", text)
+    text += "\n[trackstiff.void]\nintervals = " + json.dumps(rows) + "\n"
+    (root / "survey.toml").write_text(text)
+
+
+def run_case(out: Path, hidden: str | None, params: dict, seed: int, km: float,
+             reuse: bool = False) -> dict:
+    t0 = time.perf_counter()
+    root = out / "in" / f"SYN-{seed}-{hidden or 'clean'}"
+    work = out / "work" / root.name
+    again = reuse and (work / "compare.json").exists()
+    if not again:
+        root = synth_survey(out / "in", km=km, seed=seed, hidden=hidden,
+                            hidden_params=params or None, validation=True,
+                            load_channels=hidden in LOAD_CHANNELS, overwrite=True)
+        truth = json.loads((out / "in" / f"{root.name}.truth.json").read_text())
+        if hidden == "void":
+            void_intervals_to_toml(root, truth)
+    t_synth = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    opts = chain.ChainOptions()
+    if not again:  # the surveys and their compares of an earlier run (the model runs of
+        shutil.rmtree(work, ignore_errors=True)  # the diagnosis are cached there too)
+        chain.ingest_step(root, work)
+        chain.align_step(root, work)
+        chain.invert_step(root, work, opts)
+        chain.simulate_prepare_step(root, work, opts)
+        chain.compare_step(root, work, opts)
+    t_chain = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    s = chain.diagnose_step(root, work, opts)
+    t_diag = time.perf_counter() - t2
+    missing = [m.split(":")[0] for m in s["missing"]]
+    row = next((r for r in s["rows"] if r["effect"] == hidden), None)
+    floors = {u: float(np.mean([n["noise_floor"] for n in s["noise_floor"] if n["unit"] == u]))
+              for u in ("mm", "kN")}
+    falls = None
+    if hidden and row and row["verdict"] == "missing":
+        ok = []
+        for kind in TOUCHES[hidden]:
+            unit = "mm" if kind == "h" else "kN"
+            b = row[f"heldout_rmse_before_{kind}_{unit}"]
+            a = row[f"heldout_rmse_after_{kind}_{unit}"]
+            if b is None:
+                continue
+            ok.append(a <= 0.5 * b or a <= 1.25 * floors[unit])
+        falls = all(ok) if ok else None
+    return {"hidden": hidden, "params": params, "seed": seed, "missing": missing,
+            "first": missing[0] if missing else None, "row": row, "falls": falls,
+            "floors": floors, "t_synth": t_synth, "t_chain": t_chain, "t_diag": t_diag,
+            "evaluations": s["evaluations"], "structure": list(s["unexplained_structure"]),
+            "verdicts": {r["effect"]: r["verdict"] for r in s["rows"]}}
+
+
+def _fmt(v, nd=2) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def report(results: list[dict], timing: dict | None, km: float) -> str:
+    lines = [f"# bench_diagnose ({dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC)", "",
+             f"Machine: {machine()}", "", f"Surveys of {km:g} km, validation run and extra pass "
+             "each (load channels on for clean, rail_profile and dynamic_load).", ""]
+    effects = list(CASES)
+    lines += ["## Confusion (rows: hidden; columns: first effect called missing)", "",
+              "| hidden \\ first | " + " | ".join(effects) + " | none | first correct | "
+              "error falls |", "|---" * (len(effects) + 4) + "|"]
+    total_ok = 0
+    for hidden in [*effects, None]:
+        rs = [r for r in results if r["hidden"] == hidden]
+        if not rs:
+            continue
+        counts = [sum(r["first"] == e for r in rs) for e in effects]
+        none = sum(r["first"] is None for r in rs)
+        ok = sum(r["first"] == hidden for r in rs) if hidden else none
+        total_ok += ok if hidden else 0
+        falls = sum(bool(r["falls"]) for r in rs)
+        lines.append(f"| {hidden or 'clean'} | " + " | ".join(map(str, counts))
+                     + f" | {none} | {ok}/{len(rs)} | {falls if hidden else '-'} |")
+    n_hidden = sum(r["hidden"] is not None for r in results)
+    n_clean_missing = sum(len(r["missing"]) for r in results if r["hidden"] is None)
+    lines += ["", f"Hidden named missing and first: {total_ok}/{n_hidden}; `missing` calls over "
+              f"the clean seeds: {n_clean_missing}.", "",
+              "## Cases", "",
+              "| hidden | params | seed | missing (order) | reduction % | CI low % | "
+              "h before/after mm | Q before/after kN | floor h mm / Q kN | evals | diagnose s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        row = r["row"] or {}
+        lines.append(
+            f"| {r['hidden'] or 'clean'} | {json.dumps(r['params'])} | {r['seed']} | "
+            f"{', '.join(r['missing']) or '-'} | {_fmt(row.get('reduction_pct'), 1)} | "
+            f"{_fmt(row.get('ci_low_pct'), 1)} | "
+            f"{_fmt(row.get('heldout_rmse_before_h_mm'), 3)}/"
+            f"{_fmt(row.get('heldout_rmse_after_h_mm'), 3)} | "
+            f"{_fmt(row.get('heldout_rmse_before_Q_kN'))}/{_fmt(row.get('heldout_rmse_after_Q_kN'))}"
+            f" | {_fmt(r['floors']['mm'], 3)} / {_fmt(r['floors']['kN'])} | {r['evaluations']} | "
+            f"{r['t_diag']:.0f} |")
+    if timing:
+        lines += ["", "## Timing", "", "| survey | chain s | diagnose s (cold cache) | "
+                  "diagnose s (again, cached) | evaluations |", "|---|---|---|---|---|",
+                  f"| {timing['km']:g} km clean, validation, load channels | "
+                  f"{timing['t_chain']:.0f} | {timing['t_diag']:.0f} | {timing['t_again']:.1f} | "
+                  f"{timing['evaluations']} |"]
+    return "\n".join(lines)
+
+
+def timing_case(out: Path, km: float) -> dict:
+    root = synth_survey(out / "in", km=km, seed=999, validation=True, load_channels=True,
+                        overwrite=True)
+    work = out / "work" / root.name
+    shutil.rmtree(work, ignore_errors=True)
+    opts = chain.ChainOptions()
+    t = time.perf_counter()
+    chain.ingest_step(root, work)
+    chain.align_step(root, work)
+    chain.invert_step(root, work, opts)
+    chain.simulate_prepare_step(root, work, opts)
+    chain.compare_step(root, work, opts)
+    t_chain = time.perf_counter() - t
+    t = time.perf_counter()
+    s = chain.diagnose_step(root, work, opts)
+    t_diag = time.perf_counter() - t
+    t = time.perf_counter()
+    chain.diagnose_step(root, work, opts)  # every model evaluation is reused from work/
+    return {"km": km, "t_chain": t_chain, "t_diag": t_diag,
+            "t_again": time.perf_counter() - t, "evaluations": s["evaluations"]}
+
+
+def limit_memory(gib: float) -> None:
+    """Cap this process's data segment: a model run at extreme parameters (tiny stable steps)
+    then fails with MemoryError, which the diagnosis reports for that candidate, instead of
+    the kernel's OOM killer ending the whole bench."""
+    import resource
+
+    cap = int(gib * 2**30)
+    resource.setrlimit(resource.RLIMIT_DATA, (cap, cap))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--km", type=float, default=4.0)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_diagnose"))
+    ap.add_argument("--only", default=None, help="comma-separated hidden effects (and 'clean')")
+    ap.add_argument("--clean", type=int, default=10, help="clean seeds")
+    ap.add_argument("--per", type=int, default=3, help="cases per hidden effect (at most 3)")
+    ap.add_argument("--timing-km", type=float, default=12.0, help="0: skip the timing case")
+    ap.add_argument("--no-matrix", action="store_true", help="timing case only")
+    ap.add_argument("--results", type=Path, default=None, help="JSON lines of every case")
+    ap.add_argument("--report-only", action="store_true",
+                    help="print the report of the cases already in the results file")
+    ap.add_argument("--max-gib", type=float, default=12.0, help="memory cap (GiB)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep the surveys and compares already in --out (diagnose again)")
+    args = ap.parse_args()
+    limit_memory(args.max_gib)
+    only = set(args.only.split(",")) if args.only else None
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log = args.results or out / "results.jsonl"
+    timing_log = out / "timing.json"
+    if args.report_only:
+        results = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        timing = json.loads(timing_log.read_text()) if timing_log.exists() else None
+        print(report(results, timing, args.km))
+        return
+    timing = None
+    if args.timing_km > 0:  # first, while the machine is least busy with this bench
+        timing = timing_case(out, args.timing_km)
+        timing_log.write_text(json.dumps(timing))
+        print(f"timing: {timing}", file=sys.stderr, flush=True)
+    results = []
+    if not args.no_matrix:
+        names = [h for h in CASES if only is None or h in only]
+        todo = [(h, CASES[h][j], 100 + 10 * list(CASES).index(h) + j)
+                for j in range(args.per) for h in names]  # one of each effect, then again
+        if only is None or "clean" in only:
+            todo += [(None, {}, 200 + k) for k in range(args.clean)]
+        for hidden, params, seed in todo:
+            r = run_case(out, hidden, params, seed, args.km, args.reuse)
+            results.append(r)
+            with open(log, "a") as fh:
+                fh.write(json.dumps(r, default=str) + "\n")
+            print(f"{hidden or 'clean'} {params} seed {seed}: missing {r['missing']} "
+                  f"({r['t_diag']:.0f} s diagnose)", file=sys.stderr, flush=True)
+    print(report(results, timing, args.km))
+
+
+if __name__ == "__main__":
+    main()
