@@ -1086,7 +1086,7 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     runs += compare_history(work, cfg.survey_id, cfg.line_id)
     tables["model_runs"] = wh.MODEL_RUNS.conform(pl.DataFrame(runs))
     paths = {name: str(work / "derived" / f"{name}.parquet")
-             for name in ("stiffness", "stiffness_10m", "anomalies", "residuals")
+             for name in ("stiffness", "stiffness_10m", "anomalies", "residuals", "diagnosis")
              if (work / "derived" / f"{name}.parquet").exists()}
     parts = sorted((work / "derived" / "wheel_loads").glob("*.parquet"))
     if parts:  # published as parts: nothing is concatenated or copied
