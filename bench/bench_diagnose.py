@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
+from _machine import cpu_name  # noqa: E402  (bench/_machine.py)
 
 from pipeline import chain  # noqa: E402
 from pipeline.synth import synth_survey  # noqa: E402
@@ -53,14 +54,7 @@ TOUCHES = {"rail_profile": ("h",), "dynamic_load": ("h",), "cubic_foundation": (
 
 
 def machine() -> str:
-    cpu = "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     return f"{platform.node()}, {os.cpu_count()} cores, {cpu}, Python {platform.python_version()}"
 
 

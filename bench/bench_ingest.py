@@ -28,6 +28,8 @@ import polars as pl
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from _machine import cpu_name  # noqa: E402  (bench/_machine.py)
+
 import pipeline.ingest as ingest  # noqa: E402
 from schemas.raw import DEFLECTION, WHEEL_LOADS  # noqa: E402
 
@@ -197,14 +199,7 @@ def variant_timings(file: Path, repeats: int, out: Path) -> list[str]:
 
 
 def machine() -> str:
-    cpu = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     import pyarrow
 

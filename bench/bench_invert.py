@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
+from _machine import cpu_name  # noqa: E402  (bench/_machine.py)
 from scipy.optimize import brentq  # noqa: E402
 
 from pipeline.stiffness import cubic, winkler  # noqa: E402
@@ -197,16 +198,6 @@ def bench_cubic(rng, n_fast, n_naive, n_check, rows):
         "err_fd_KE": err_fd_KE,
         "err_fd_u": err_fd_u,
     }
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main(argv=None) -> None:

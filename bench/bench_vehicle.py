@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
+from _machine import cpu_name  # noqa: E402  (bench/_machine.py)
 from scipy.integrate import solve_ivp  # noqa: E402
 from scipy.ndimage import gaussian_filter1d  # noqa: E402
 
@@ -109,14 +110,7 @@ def user_scipy_chunk(track: Track, speed: float, x0: float, x1: float, dx: float
 
 
 def machine() -> str:
-    cpu = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     return (
         f"{datetime.date.today().isoformat()}, {cpu}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
