@@ -294,6 +294,15 @@ def _fit_run_tags(tags: pl.DataFrame, sign: int, reference: dict[str, float], fi
     )
 
 
+def _run_fit(folder: SurveyFolder, work: Path, run, reference: dict[str, float]):
+    """A validation run's or pass's tag fit: ``(prefix, sign, tags, fit)``; ``reference`` the
+    tag mileposts of the other runs and the main run (align_step and compare_step share it)."""
+    prefix = f"{'validation' if run.kind == 'validation' else 'passes'}/{run.run_id}"
+    sign = 1 if run.direction == "increasing" else -1
+    tags = _validated(work, f"{prefix}/tags")
+    return prefix, sign, tags, _fit_run_tags(tags, sign, reference, folder.rel(run.files["tags"]))
+
+
 def _tag_rows(run: str, tags: pl.DataFrame, fit: align.TagFit) -> pl.DataFrame:
     rows = tags.select("tag_id", "t_s", "odometer_m", "milepost").with_columns(
         run=pl.lit(run),
@@ -342,13 +351,9 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
     offset = None
     if "geometry" in folder.files:
         offset = _align_geometry(folder, work, run, vehicle)
+    run_ref = {**reference, **dict(zip(tags["tag_id"], tags["milepost"], strict=True))}
     for pass_run in folder.validation + folder.passes:
-        kind = "validation" if pass_run.kind == "validation" else "passes"
-        prefix = f"{kind}/{pass_run.run_id}"
-        run_tags = _validated(work, f"{prefix}/tags")
-        sign = 1 if pass_run.direction == "increasing" else -1
-        run_ref = {**reference, **dict(zip(tags["tag_id"], tags["milepost"], strict=True))}
-        run_fit = _fit_run_tags(run_tags, sign, run_ref, folder.rel(pass_run.files["tags"]))
+        prefix, _, run_tags, run_fit = _run_fit(folder, work, pass_run, run_ref)
         tag_tables.append(_tag_rows(prefix, run_tags, run_fit))
     pl.concat(tag_tables, how="diagonal_relaxed").write_parquet(work / "aligned" / "tags.parquet")
     pl.DataFrame(
@@ -675,13 +680,14 @@ CHUNK_M = 5000.0  # integration chunk (the plan adds the start-transient overlap
 CHUNKS_PER_BATCH = 20  # about 100 km, about a second per task (stack.md: ~7 ms per task)
 
 
-def simulation_setup(folder: SurveyFolder, options: ChainOptions):
-    """The simulated vehicle and force laws implied by the options' simulation effects."""
+def simulation_setup(folder: SurveyFolder, options: ChainOptions, vehicle=None):
+    """The simulated vehicle (``vehicle``, default the survey's car) and force laws implied by
+    the options' simulation effects."""
     import dataclasses
 
     from pipeline.vehicle.model import ForceLaws
 
-    vehicle = read_vehicle_toml(folder.vehicle_toml)
+    vehicle = vehicle or read_vehicle_toml(folder.vehicle_toml)
     laws: dict = {}
     for effect in options.make_effects():
         if "simulation" not in effect.acts_on or not hasattr(effect, "simulation_params"):
@@ -793,26 +799,6 @@ def simulate_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
 COMPARE_SPACING_M = 1.0  # residuals kept about every metre of each channel
 
 
-def _vehicle_with_effects(vehicle, options: ChainOptions):
-    """A vehicle with the options' simulation effects on its parameters (c_s of the wedges)."""
-    import dataclasses
-
-    for effect in options.make_effects():
-        if "simulation" in effect.acts_on and hasattr(effect, "simulation_params"):
-            sim = effect.simulation_params()
-            if "c_s" in sim:
-                vehicle = dataclasses.replace(vehicle, c_s=sim["c_s"])
-    return vehicle
-
-
-def _run_fit(folder: SurveyFolder, work: Path, run, reference: dict[str, float]):
-    prefix = f"{'validation' if run.kind == 'validation' else 'passes'}/{run.run_id}"
-    sign = 1 if run.direction == "increasing" else -1
-    fit = _fit_run_tags(_validated(work, f"{prefix}/tags"), sign, reference,
-                        folder.rel(run.files["tags"]))
-    return prefix, sign, fit
-
-
 def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_model,
                    effects) -> list:
     """A pass's h_left/h_right against the main run's modulus, this pass's car and load."""
@@ -820,7 +806,7 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
     from pipeline.stiffness.forward import forward_yr
 
     cfg = folder.config
-    prefix, sign, fit = _run_fit(folder, work, run, reference)
+    prefix, sign, _, fit = _run_fit(folder, work, run, reference)
     d = _validated(work, f"{prefix}/deflection")
     vehicle = read_vehicle_toml(run.vehicle_toml or folder.vehicle_toml)
     odo = d["odometer_m"].to_numpy()
@@ -864,13 +850,13 @@ def _validation_channels(folder: SurveyFolder, work: Path, run, reference,
     from pipeline.vehicle.integrate import LOWPASS_HZ, lowpass_25hz, simulate
     from pipeline.vehicle.model import WHEEL_NAMES, wheel_offsets_m
 
-    prefix, sign, fit = _run_fit(folder, work, run, reference)
+    prefix, sign, _, fit = _run_fit(folder, work, run, reference)
     track_path = work / "derived" / "track"
     track, layout, _ = load_track(track_path, "measured")
     if sign != layout.sign:
         return [], [f"{prefix}: runs against the main run's direction are not compared yet"]
     laws = wheel_laws.load_laws(track_path / "laws-measured")
-    vehicle = _vehicle_with_effects(read_vehicle_toml(run.vehicle_toml), options)
+    vehicle = simulation_setup(folder, options, read_vehicle_toml(run.vehicle_toml))[0]
     wl = _validated(work, f"{prefix}/wheel_loads")
     odo = wl["odometer_m"].to_numpy()
     x = layout.sign * (fit.s_of_odometer(odo) - layout.s0_m)

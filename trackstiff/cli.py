@@ -299,18 +299,15 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     import json
 
     from pipeline.chain import ChainOptions, assemble_step, diagnose_step
-    from pipeline.warehouse import publish, read_manifest
+    from pipeline.warehouse import publish
 
     warehouse = Path(args.warehouse).resolve()
-    entry = read_manifest(warehouse)["surveys"].get(args.survey_id)
-    if entry is None:
-        raise TrackstiffError(f"survey {args.survey_id!r} is not in the warehouse {warehouse}")
+    entry = _published(warehouse, args.survey_id)
     work = warehouse / "_work" / args.survey_id / entry["key"][:16]
     if not (work / "compare.json").exists():
         raise TrackstiffError(f"{work}: no compare of this survey's model run; re-run it with "
                               "`trackstiff run --force`")
-    opts = json.loads((work / "compare.json").read_text())["options"]
-    options = ChainOptions(opts["inversion"], tuple(opts["effects"]), opts["y_c_mm"])
+    options = ChainOptions(**json.loads((work / "compare.json").read_text())["options"])
     quiet = args.json or args.quiet
     tried = None
     if args.candidates:
@@ -324,8 +321,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     summary = diagnose_step(entry["source_dir"], work, options, seed=args.seed,
                             candidates=tried,
                             progress=None if quiet else (lambda m: print(m, file=sys.stderr)))
-    staged = assemble_step(entry["source_dir"], work, options)
-    staged["tables"]["diagnosis"] = str(work / "derived" / "diagnosis.parquet")
+    staged = assemble_step(entry["source_dir"], work, options)  # with derived/diagnosis
     publish(warehouse, staged["survey_id"], staged["line_id"], staged["tables"],
             key=staged["key"], content_sha256=staged["content_sha256"],
             source_dir=staged["source_dir"])
