@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,22 +64,39 @@ def _resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return np.interp(grid, x, y)
 
 
-def _rail_columns(path: Path, rail: str, columns: list[str]) -> pl.DataFrame:
-    """Some columns of one rail of a stiffness Parquet file (only those are read)."""
-    return pl.scan_parquet(path).filter(pl.col("rail") == rail).select(columns).collect()
+def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: Layout,
+                *, dx_m: float = DX_M, smooth_m: float = SMOOTH_M) -> Track:
+    """The measured-stiffness track of one survey on a uniform chainage grid (m).
+
+    ``stiffness`` rows of both rails (``chainage_m``, ``rail``, ``KE_kN_per_mm``); samples
+    without a KE (dropouts, yr <= 0) are bridged linearly. ``geometry``: the aligned geometry
+    (``milepost``, ``profile_left_mm``, ``profile_right_mm``), or None for level rails.
+    """
+    lo_hi = (float(stiffness["chainage_m"].min()), float(stiffness["chainage_m"].max()))
+    return _track(lo_hi, lambda rail: stiffness.filter(pl.col("rail") == rail), geometry,
+                  layout, dx_m, smooth_m)
 
 
 def build_track_from_parquet(path: Path, geometry: pl.DataFrame | None, layout: Layout,
                              *, dx_m: float = DX_M, smooth_m: float = SMOOTH_M) -> Track:
     """``build_track`` from a published-shape stiffness file, one rail's chainage and KE at a
     time: the survey's whole stiffness table is never in memory (1000 km: 8 M rows)."""
-    lo = pl.scan_parquet(path).select(pl.col("chainage_m").min().alias("lo"),
-                                      pl.col("chainage_m").max().alias("hi")).collect()
-    x0, x1 = float(lo["lo"][0]), float(lo["hi"][0])
+    lo_hi = pl.scan_parquet(path).select(pl.col("chainage_m").min(),
+                                         pl.col("chainage_m").max().alias("hi")).collect().row(0)
+    return _track(lo_hi, lambda rail: _rail_columns(path, rail, ["chainage_m", "KE_kN_per_mm"]),
+                  geometry, layout, dx_m, smooth_m)
+
+
+def _track(lo_hi: tuple[float, float], rail_rows: Callable[[str], pl.DataFrame],
+           geometry: pl.DataFrame | None, layout: Layout, dx_m: float,
+           smooth_m: float) -> Track:
+    """The track over chainage ``lo_hi`` (m) from each rail's ``chainage_m, KE_kN_per_mm``
+    rows (``rail_rows(rail)``, fetched one rail at a time) and the aligned geometry."""
+    x0, x1 = float(lo_hi[0]), float(lo_hi[1])
     grid = x0 + dx_m * np.arange(int(np.floor((x1 - x0) / dx_m)) + 1)
     ke = {}
     for rail in ("L", "R"):
-        part = _rail_columns(path, rail, ["chainage_m", "KE_kN_per_mm"])
+        part = rail_rows(rail)
         raw = _resample(part["chainage_m"].to_numpy(),
                         part["KE_kN_per_mm"].to_numpy().astype(float), grid)
         del part
@@ -92,36 +110,15 @@ def build_track_from_parquet(path: Path, geometry: pl.DataFrame | None, layout: 
     return Track(x0, dx_m, ke["L"], ke["R"], prof["L"], prof["R"])
 
 
+def _rail_columns(path: Path, rail: str, columns: list[str]) -> pl.DataFrame:
+    """Some columns of one rail of a stiffness Parquet file (only those are read)."""
+    return pl.scan_parquet(path).filter(pl.col("rail") == rail).select(columns).collect()
+
+
 def speed_profile_from_parquet(path: Path, smooth_m: float = 50.0) -> tuple[np.ndarray, ...]:
     """``speed_profile`` reading only the left rail's chainage and speed."""
     return speed_profile(_rail_columns(path, "L", ["rail", "chainage_m", "speed_mps"]),
                          smooth_m)
-
-
-def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: Layout,
-                *, dx_m: float = DX_M, smooth_m: float = SMOOTH_M) -> Track:
-    """The measured-stiffness track of one survey on a uniform chainage grid (m).
-
-    ``stiffness`` rows of both rails (``chainage_m``, ``rail``, ``KE_kN_per_mm``); samples
-    without a KE (dropouts, yr <= 0) are bridged linearly. ``geometry``: the aligned geometry
-    (``milepost``, ``profile_left_mm``, ``profile_right_mm``), or None for level rails.
-    """
-    x0 = float(stiffness["chainage_m"].min())
-    x1 = float(stiffness["chainage_m"].max())
-    grid = x0 + dx_m * np.arange(int(np.floor((x1 - x0) / dx_m)) + 1)
-    ke = {}
-    for rail in ("L", "R"):
-        part = stiffness.filter(pl.col("rail") == rail)
-        raw = _resample(part["chainage_m"].to_numpy(),
-                        part["KE_kN_per_mm"].to_numpy().astype(float), grid)
-        ke[rail] = smooth_stiffness(raw, dx_m, smooth_m)
-    prof = {"L": np.zeros(grid.size), "R": np.zeros(grid.size)}
-    if geometry is not None and geometry.height > 1:
-        gx = layout.chainage(geometry["milepost"].to_numpy())
-        for rail, side in (("L", "left"), ("R", "right")):
-            p = geometry[f"profile_{side}_mm"].to_numpy().astype(float)
-            prof[rail] = _resample(gx, p, grid)
-    return Track(x0, dx_m, ke["L"], ke["R"], prof["L"], prof["R"])
 
 
 def constant_track(track: Track, KE_kN_per_mm: float) -> Track:
