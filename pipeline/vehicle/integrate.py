@@ -286,13 +286,6 @@ def _deriv(y, scale, veh, F, C, wedge, inp, out, Qw):
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _loads(y, inp, F, C, Q):
-    for k in range(8):
-        Q[k] = max(0.0, _contact(y[11 + k] - inp[I_R, k], y[30 + k] - inp[I_RDOT, k], inp, k,
-                                 F, C))
-
-
-@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, beta,
                wedge):  # fmt: skip
     """``n`` RK4 steps of ``h/n`` from ``y`` (in place) at axle-1 position ``x``: the redo of a
@@ -362,8 +355,7 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
     dts = np.empty(nsteps + 1 if filt else 1)  # time of each step (s)
     v1 = _speed(xb, vconst, vx0, vidx, vtab)
     _inputs(xb, v1, veh, off, T, x0, idx, ctl, F, C, beta, i1)
-    m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1, Qs)
-    _loads(y, i1, F, C, Qk)
+    m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk)
     Qout[:, 0] = Qk
     if filt:
         Rq[pad] = Qk
