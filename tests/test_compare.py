@@ -119,3 +119,16 @@ def test_worst_stretches_rank_a_local_misfit_first():
     worst = worst_stretches(residual_frame([ch]), n=3)
     assert worst["milepost_start"][0] * 1609.344 == pytest.approx(1200.0)
     assert pl.Series(worst["ratio"]).is_sorted(descending=True)
+
+
+def test_a_broken_effects_module_is_one_line_before_any_work(tmp_path, capsys):
+    from pipeline.synth import synth_survey as make
+
+    folder = make(tmp_path / "in", km=1.0, seed=2, passes=False)
+    bad = tmp_path / "my_effects.py"
+    bad.write_text("import numpy as np\n\ndef broken(:\n")
+    code = main(["run", str(folder), "--warehouse", str(tmp_path / "wh"),
+                 "--effects-module", str(bad), "--effects", "mine"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "my_effects.py" in err[0], err
+    assert not (tmp_path / "wh").exists()  # nothing started, nothing written

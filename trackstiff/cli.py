@@ -38,6 +38,14 @@ def _modules(values: list[str] | None) -> list[str]:
             for v in values or []]
 
 
+def _check_options(inversion: str, effects: list[str], modules: list[str]) -> None:
+    """Unknown effects, bad parameters and broken effect modules stop here, in one line,
+    before Prefect starts."""
+    from pipeline.chain import ChainOptions
+
+    ChainOptions(inversion, tuple(effects), effect_modules=tuple(modules))
+
+
 def _say(msg: str) -> None:
     print(msg, flush=True)
 
@@ -47,9 +55,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from pipeline.survey import open_survey
 
     open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
-    state = process_survey(str(args.survey_dir), str(args.warehouse), args.inversion,
-                           _effects(args.effects), force=args.force,
-                           effect_modules=_modules(args.effects_module), return_state=True)
+    effects, modules = _effects(args.effects), _modules(args.effects_module)
+    _check_options(args.inversion, effects, modules)
+    state = process_survey(str(args.survey_dir), str(args.warehouse), args.inversion, effects,
+                           force=args.force, effect_modules=modules, return_state=True)
     if state.is_failed():
         print(f"trackstiff: {state.message}", file=sys.stderr)
         return EXIT_FAILED
@@ -200,6 +209,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                else list(options.get("effects", [])))
     modules = _modules(args.effects_module) or list(options.get("effect_modules", []))
     inversion = args.inversion or options.get("inversion", "winkler")
+    _check_options(inversion, effects, modules)
     state = process_survey(str(source), str(args.warehouse), inversion, effects,
                            effect_modules=modules, return_state=True)
     if state.is_failed():
