@@ -37,6 +37,7 @@ from scipy.integrate import solve_ivp  # noqa: E402
 from scipy.ndimage import gaussian_filter1d  # noqa: E402
 
 from pipeline.vehicle.integrate import (  # noqa: E402
+    CHUNK_M,
     lowpass_25hz_distance,
     plan_chunks,
     simulate,
@@ -134,14 +135,19 @@ def main() -> None:
     chunk_m = acc_m / 4
     plan = plan_chunks(P, track, v, 0.0, acc_m, chunk_m=chunk_m)
     nsub = int(plan.nsub[0])
-    fine = 0.25 / nsub  # the fast integrator's step: compare at every step, filter from there
+    fine = 0.25 / nsub  # the raw plan's step: compare at every step, filter from there
     t0 = time.perf_counter()
-    ref = simulate_reference(P, track, v, 0.0, acc_m, output_dx_m=fine)
+    # ten samples per fast step: filtered there, the digital 25 Hz filter is the analog one
+    # to < 1 N, so ref_lp is the reference's loads filtered as a continuous signal
+    ref10 = simulate_reference(P, track, v, 0.0, acc_m, output_dx_m=fine / 10)
     t_ref = time.perf_counter() - t0
-    ref_lp = lowpass_25hz_distance(ref["Q_N"], fine, v)[:, ::nsub]  # 25 Hz loads every 0.25 m
+    ref = {**ref10, "Q_N": ref10["Q_N"][:, ::10]}
+    ref_lp = lowpass_25hz_distance(ref10["Q_N"], fine / 10, v)[:, :: 10 * nsub]
     whole = simulate(P, track, v, 0.0, acc_m, chunk_m=np.inf, output_dx_m=fine)
     chunked = simulate(P, track, v, 0.0, acc_m, chunk_m=chunk_m, output_dx_m=fine)
     lp = simulate(P, track, v, 0.0, acc_m, chunk_m=chunk_m, lowpass_hz=25.0)
+    old = simulate(P, track, v, 0.0, acc_m, chunk_m=chunk_m, lowpass_hz=25.0, store_states=True)
+    at_step = lowpass_25hz_distance(ref["Q_N"], fine, v)[:, ::nsub]  # filtered at 1/nsub
     aliased = lowpass_25hz_distance(ref["Q_N"][:, ::nsub], 0.25, v)
     # the filter's end padding spans 15 samples of each series' own step: away from the ends
     ends = slice(int(0.5 * v / 0.25), -int(0.5 * v / 0.25))
@@ -152,17 +158,38 @@ def main() -> None:
             *errors_N(chunked["Q_N"], ref["Q_N"], fine, v),
         ),
         (
-            f"fast, {chunk_m:.0f} m chunks, `lowpass_hz=25` at 0.25 m (its own step, "
-            f"{lp['info']['step_s'] * 1e3:.2f} ms), vs reference, 0.5 s from the ends",
+            f"**production**: {chunk_m:.0f} m chunks, `lowpass_hz=25` in the kernel, its own "
+            f"step ({lp['info']['step_s'] * 1e3:.2f} ms), read every 0.25 m, vs the reference "
+            "filtered as a continuous signal, 0.5 s from the ends",
             np.nan,
             float(np.abs(lp["Q_N"] - ref_lp)[:, ends].max()),
         ),
         (
+            f"the same with steps rounded to divide 0.25 m ({old['info']['step_s'] * 1e3:.2f} "
+            "ms), vs the reference filtered as a continuous signal",
+            np.nan,
+            float(np.abs(old["Q_N"] - ref_lp)[:, ends].max()),
+        ),
+        (
+            f"reference filtered at the fast step ({fine / v * 1e3:.2f} ms) vs as a continuous "
+            "signal (aliasing of its content above 250 Hz)",
+            np.nan,
+            float(np.abs(at_step - ref_lp)[:, ends].max()),
+        ),
+        (
             "reference sampled at 0.25 m, then filtered (aliasing), vs filtered then sampled",
             np.nan,
-            float(np.abs(aliased - ref_lp).max()),
+            float(np.abs(aliased - at_step).max()),
         ),
     ]
+    for vv in (17.0, 30.0):  # production at the other ends of the speed range
+        r = simulate_reference(P, track, vv, 0.0, acc_m, output_dx_m=0.25 / 60)
+        r_lp = lowpass_25hz_distance(r["Q_N"], 0.25 / 60, vv)[:, ::60]
+        p_lp = simulate(P, track, vv, 0.0, acc_m, chunk_m=chunk_m, lowpass_hz=25.0)
+        e = slice(int(0.5 * vv / 0.25), -int(0.5 * vv / 0.25))
+        rows.append((f"production at {vv:g} m/s (step {p_lp['info']['step_s'] * 1e3:.2f} ms), "
+                     "vs the reference filtered as a continuous signal", np.nan,
+                     float(np.abs(p_lp["Q_N"] - r_lp)[:, e].max())))
     dip = dip_track(10.0, 1.0)
     dref = simulate_reference(P, dip, 30.0, 0.0, 60.0, output_dx_m=0.025)
     dfast = simulate(P, dip, 30.0, 0.0, 60.0, chunk_m=np.inf, output_dx_m=0.025)
@@ -178,7 +205,8 @@ def main() -> None:
         f"{ref['Q_N'].max() / 1e3:.0f} kN\n"
     )
     print(
-        f"Reference: DOP853, rtol 1e-9, {ref['nfev']} evaluations, {t_ref:.1f} s. Fast: RK4, step "
+        f"Reference: DOP853, rtol 1e-9, {ref10['nfev']} evaluations, {t_ref:.1f} s. Fast: RK4, "
+        "step "
         f"{fine * 100:.2f} cm = {fine / v * 1e3:.2f} ms, overlap {info['overlap_m']:.0f} m, "
         f"{whole['info']['refined_steps']} of {whole['info']['steps']} steps refined. Loads "
         f"compared at every step ({fine * 100:.2f} cm), raw and after the 25 Hz low-pass.\n"
@@ -196,32 +224,39 @@ def main() -> None:
     L = speed_km * 1000.0
     long_track = bench_track(L, seed=2)
     print(f"## Speed: {speed_km:g} km of track (both rails, 8 wheels), 0.25 m output\n")
-    print("The production setting is `lowpass_hz=25` (loads low-passed at every step before they "
-          "are sampled); the raw column is the integration alone.\n")
-    print("| speed (m/s) | chunks | step (ms) | integrated km | CPU raw (s) | CPU 25 Hz (s) | "
-          "km of track / s, 25 Hz |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("The production setting is `lowpass_hz=25` (loads low-passed at every step inside the "
+          "kernel, a step of its own, read every 0.25 m); raw: loads on the steps, steps rounded "
+          "to divide 0.25 m, tighter step control. CPU time, best of 3.\n")
+    print("| speed (m/s) | raw step (ms) | CPU raw (s) | production step (ms) | chunks | "
+          "integrated km | steps refined | CPU production (s) | km of track / s, production |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     per_core, runs = {}, {}
     for vv in (17.0, 20.0, 25.0, 30.0):
         raw_s, res = best_of(lambda vv=vv: simulate(P, long_track, vv, 0.0, L), 3)
-        wall, _ = best_of(lambda vv=vv: simulate(P, long_track, vv, 0.0, L, lowpass_hz=25.0), 3)
-        i = res["info"]
-        per_core[vv], runs[vv] = speed_km / wall, res
+        wall, prod = best_of(
+            lambda vv=vv: simulate(P, long_track, vv, 0.0, L, lowpass_hz=25.0), 3)
+        i, j = res["info"], prod["info"]
+        per_core[vv], runs[vv] = speed_km / wall, prod
         print(
-            f"| {vv:g} | {i['chunks']} | {i['step_s'] * 1e3:.2f} | {i['km_integrated']:.1f} | "
-            f"{raw_s:.2f} | {wall:.2f} | {per_core[vv]:.0f} |"
+            f"| {vv:g} | {i['step_s'] * 1e3:.2f} | {raw_s:.2f} | {j['step_s'] * 1e3:.2f} | "
+            f"{j['chunks']} | {j['km_integrated']:.1f} | "
+            f"{100 * j['refined_steps'] / j['steps']:.1f} % | {wall:.2f} | {per_core[vv]:.0f} |"
         )
     wall2, _ = best_of(
         lambda: simulate(P, long_track, v, 0.0, L, n_threads=2, batch_size=2, lowpass_hz=25.0),
         2, time.perf_counter,
     )
     print(f"| {v:g}, 2 threads (wall time) | | | | | {wall2:.2f} | {speed_km / wall2:.0f} |\n")
-    one = simulate(P, long_track, v, 0.0, L, chunk_m=np.inf)
-    seam_raw, seam_filt = errors_N(runs[v]["Q_N"], one["Q_N"], 0.25, v)
+    one = simulate(P, long_track, v, 0.0, L, chunk_m=np.inf, lowpass_hz=25.0)
+    seams = float(np.abs(runs[v]["Q_N"] - one["Q_N"]).max())
+    raw_chunks = simulate(P, long_track, v, 0.0, L)
+    raw_one = simulate(P, long_track, v, 0.0, L, chunk_m=np.inf)
+    seam_raw, seam_filt = errors_N(raw_chunks["Q_N"], raw_one["Q_N"], 0.25, v)
     print(
-        f"Chunk seams ({runs[v]['info']['chunks']} chunks of 5 km, default overlap "
-        f"{runs[v]['info']['overlap_m']:.0f} m, against one chunk over the {speed_km:g} km): "
-        f"max difference {seam_raw:.1f} N raw, {seam_filt:.1f} N after 25 Hz.\n"
+        f"Chunk seams ({runs[v]['info']['chunks']} chunks of {CHUNK_M / 1e3:g} km, default "
+        f"overlap {runs[v]['info']['overlap_m']:.0f} m, against one chunk over the "
+        f"{speed_km:g} km, {v:g} m/s): production {seams:.1f} N; raw {seam_raw:.1f} N "
+        f"({seam_filt:.1f} N after 25 Hz).\n"
     )
 
     # 3. the plain scipy route on the same chunks ---------------------------------------------

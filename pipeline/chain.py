@@ -676,8 +676,8 @@ def average_bins(sums: list[pl.DataFrame], inv, ids: dict[str, str],
 
 # ------------------------------------------------------------------------------ simulate
 
-CHUNK_M = 5000.0  # integration chunk (the plan adds the start-transient overlap to each)
-CHUNKS_PER_BATCH = 20  # about 100 km, about a second per task (stack.md: ~7 ms per task)
+CHUNK_M = 10_000.0  # integrate.CHUNK_M (not imported here: numba would load with the CLI)
+CHUNKS_PER_BATCH = 10  # about 100 km, about a second per task (stack.md: ~7 ms per task)
 
 
 def simulation_setup(folder: SurveyFolder, options: ChainOptions, vehicle=None):
@@ -1170,7 +1170,12 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
     work = Path(work_dir)
     opts = ChainOptions(options.inversion, tuple(effects), options.y_c_mm)
     made = json.loads((work / "compare.json").read_text()).get("created_at")  # a new base
-    key = hashlib.sha256(json.dumps([opts.as_dict(), pipeline.__version__, made]).encode()
+    folder = open_survey(survey_dir)
+    void = next((e for e in make_effects(tuple(effects)) if e.name == "void"), None)
+    blob = [opts.as_dict(), pipeline.__version__, made]
+    if void is not None:  # survey.toml's intervals are part of the void model run
+        blob.append(_void_intervals(folder, void))
+    key = hashlib.sha256(json.dumps(blob).encode()
                          ).hexdigest()[:16]  # compare (new code, new data): new evaluations
     scratch = work / "diagnose" / key
     done = scratch / "diagnose_eval.json"
@@ -1185,8 +1190,6 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
             _link_tree(work / name, scratch / name)
     else:
         invert_step(survey_dir, scratch, opts)
-    folder = open_survey(survey_dir)
-    void = next((e for e in make_effects(tuple(effects)) if e.name == "void"), None)
     if void is not None:  # the hanging-tie inversion inside the intervals (see _void_*)
         _void_stiffness(folder, scratch, void)
     if folder.validation:
@@ -1481,27 +1484,38 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
     for t in tried:
         # a local effect (voids) is judged near where it acts, fixed before any fit, so that
         # it is not drowned by the kilometres it leaves alone; every other on all samples
-        near = (local or {}).get(t.cand.effect)
+        near, placebo = (local or {}).get(t.cand.effect, (None, None))
         vt = v if near is None else np.where(near, v, 0.0)
         sb = dg.group_block_sums(vt * z_cur ** 2, groups.block, groups.index, G, K)
         sa = dg.group_block_sums(vt * t.held.r_after ** 2, groups.block, groups.index, G, K)
         with np.errstate(divide="ignore", invalid="ignore"):
-            boot = np.nan_to_num(dg.bootstrap_reduction(sb, sa, n_boot, seed), nan=0.0)
             red = np.nan_to_num(dg.reduction_pct(sb.sum(axis=1), sa.sum(axis=1)), nan=0.0)
-        p = np.array([dg.p_above(boot[:, g], threshold_pct) if sb[g].sum() > 0 else 1.0
+            if near is None:
+                boot = np.nan_to_num(dg.bootstrap_reduction(sb, sa, n_boot, seed), nan=0.0)
+            else:
+                # a few short windows are too few blocks to resample: the spread of the
+                # statistic comes from its placebo copies on track without the effect (the
+                # same fit, the same folds), and the true reduction is "observed - copy"
+                null = dg.local_reductions(z_cur, v, t.column, folds, groups.index, G, placebo)
+                boot = red[None, :] - null
+        p = np.array([dg.p_above(boot[np.isfinite(boot[:, g]), g], threshold_pct)
+                      if sb[g].sum() > 0 and np.isfinite(boot[:, g]).any() else 1.0
                       for g in range(G)])
-        stats_.append((sb, sa, boot, red, p, vt))
+        stats_.append((sb, sa, boot, red, p, vt, near))
     p_all = np.concatenate([st[4] for st in stats_]) if stats_ else np.zeros(0)
     p_adj_all = dg.holm(p_all).reshape(len(tried), G) if p_all.size else p_all
     level_all = dg.holm_levels(p_all, alpha).reshape(len(tried), G) if p_all.size else p_all
     out = []
-    for i, (t, (sb, sa, boot, red, p, vt)) in enumerate(zip(tried, stats_, strict=True)):
+    for i, (t, (sb, sa, boot, red, p, vt, near)) in enumerate(zip(tried, stats_, strict=True)):
         untouched = np.array([sb[h].sum() <= 0 for h in range(G)])
         g = int(np.lexsort((-red, untouched, p_adj_all[i]))[0])  # best: lowest adjusted p
         lev = level_all[i, g]
-        lo_ci, hi_ci = np.quantile(boot[:, g], [lev, 1 - lev])
+        finite = np.isfinite(boot[:, g])
+        lo_ci, hi_ci = (np.quantile(boot[finite, g], [lev, 1 - lev]) if finite.any()
+                        else (np.nan, np.nan))
         worse = [groups.names[h] for h in range(G)
-                 if sb[h].sum() > 0 and np.quantile(boot[:, h], 1 - alpha) < -threshold_pct]
+                 if sb[h].sum() > 0 and np.isfinite(boot[:, h]).any()
+                 and np.nanquantile(boot[:, h], 1 - alpha) < -threshold_pct]
         on_g = (groups.index == g) & (vt > 0)
         fold_red = np.array([dg.reduction_pct(np.sum(v[m] * z_cur[m] ** 2),
                                               np.sum(v[m] * t.held.r_after[m] ** 2))
@@ -1531,7 +1545,7 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
                     "touched_pct": float(100.0 * on_g.sum() / max(1, (groups.index == g).sum())),
                     "combined_pct": t.held.reduction_pct,
                     "fold_min": float(fold_red.min()) if fold_red.size else None,
-                    "pass": not why, "why": why, "twin": None})
+                    "pass": not why, "why": why, "twin": None, "near": near})
     for a in out:
         for b in out:
             if a is b or not (a["pass"] or b["pass"]):
@@ -1546,10 +1560,13 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
 def _diag_row(j: dict, step: int, threshold_pct: float, res: pl.DataFrame,
               inv_sigma: np.ndarray, z_before: np.ndarray) -> dict:
     """The ``diagnosis`` row of a judged candidate (RMSEs of its best source, in noise-floor
-    units; per channel kind in mm and kN over the held-out samples of every source)."""
+    units; per channel kind in mm and kN over the held-out samples of every source, or of a
+    local candidate over the samples it is judged on: it changes no other)."""
     t = j["tried"]
     kind = res["unit"].to_numpy()
     ok = inv_sigma > 0
+    if j.get("near") is not None:
+        ok = ok & j["near"]
     rb = np.where(ok, z_before / np.where(ok, inv_sigma, 1.0), np.nan)
     ra = np.where(ok, t.held.r_after / np.where(ok, inv_sigma, 1.0), np.nan)
 
@@ -1666,7 +1683,10 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
         reach = VOID_REACH_M / M_PER_MI
         spans = [(lo - reach, hi + reach)
                  for lo, hi in _void_intervals(folder, make_effects(["void"])[0])]
-        local["void"] = _inside(base["milepost"].to_numpy(), spans)
+        near = _inside(base["milepost"].to_numpy(), spans)
+        channel_id = base.select(pl.struct("source", "channel").rank("dense")
+                                 ).to_series().to_numpy()
+        local["void"] = (near, dg.placebo_shifts(base["milepost"].to_numpy(), channel_id, near))
     current = [e for e in options.effects]
     present = {parse_name(e) for e in current}
     remaining = [c for c in catalogue(vehicle.c_t, vehicle.c_s) if c.effect not in present

@@ -277,6 +277,24 @@ def test_fast_matches_reference_on_switch_and_crossing():
     assert np.abs(lp["Q_N"] - ref_lp).max() < LIMIT_N
 
 
+@pytest.mark.parametrize("speed_mps", [17.0, 30.0])
+def test_production_loads_match_reference_filtered_as_continuous_signal(speed_mps):
+    """The pipeline's setting (25 Hz low-pass in the kernel, a step of its own near the
+    stability limit, loads read between steps) against the reference sampled at 4 kHz and
+    more, where the digital filter is the analog one to < 1 N (docs/vehicle.md). Filtering
+    samples at the kernel's own 500-600 Hz instead would alias up to 100-250 N of the loads'
+    content above 250 Hz into the band. Limit 250 N: half the requirement; the 2 km benchmark
+    track gives 40-100 N at 17-30 m/s."""
+    track = make_track(200.0)
+    fine = 0.25 / 40
+    ref = simulate_reference(P, track, speed_mps, 0.0, 200.0, output_dx_m=fine)
+    ref_lp = lowpass_25hz_distance(ref["Q_N"], fine, speed_mps)[:, ::40]
+    lp = simulate(P, track, speed_mps, 0.0, 200.0, lowpass_hz=25.0)
+    assert lp["info"]["step_s"] > 1.85e-3  # not rounded down to divide the 0.25 m spacing
+    ends = slice(int(0.3 * speed_mps / 0.25), -int(0.3 * speed_mps / 0.25))  # filter padding
+    assert np.abs(lp["Q_N"] - ref_lp)[:, ends].max() < 250.0
+
+
 def test_fast_matches_reference_with_speed_profile_and_void():
     track = make_track(120.0, seed=2)
     xs = np.arange(-40.0, 200.0, 2.0)

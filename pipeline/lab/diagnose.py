@@ -327,6 +327,103 @@ def holm_levels(p: np.ndarray, alpha: float) -> np.ndarray:
     return alpha / (p.size - rank)
 
 
+# ------------------------------------------------------------------------------ local effects
+
+
+@dataclass(frozen=True)
+class Placebo:
+    """Circular shifts of a local candidate's judged rows (``template``, row indices) along the
+    line: ``idx[d, i]`` is the row of the same channel nearest to template row ``i``'s position
+    plus ``offsets_m[d]`` (wrapped within the channel's span), ``ok[d, i]`` false where that
+    row is more than ``max_gap_m`` off (a dropout). Shifts that would bring a template row
+    onto the judged rows themselves are left out (:func:`placebo_shifts`)."""
+
+    template: np.ndarray  # (T,) row indices
+    offsets_m: np.ndarray  # (D,)
+    idx: np.ndarray  # (D, T)
+    ok: np.ndarray  # (D, T)
+
+
+def placebo_shifts(milepost: np.ndarray, channel: np.ndarray, near: np.ndarray,
+                   step_m: float = 1.0, max_gap_m: float = MAX_PAIR_GAP_M,
+                   max_copies: int = 1000) -> Placebo:
+    """Every shift of the rows ``near`` (bool per row) by a multiple of ``step_m`` (m) that
+    keeps all of them off ``near`` itself: the placebo copies of a local effect's windows.
+    On a long line the step grows so that there are at most ``max_copies`` shifts (memory
+    and time stay flat; 1000 copies resolve p-values down to 1e-3, five times under the
+    smallest Holm level of a step, 0.05 / 10).
+
+    ``channel``: an integer id per row (rows are only ever moved within their channel, whose
+    sampling and noise they share); positions wrap around each channel's span, so every
+    placebo copy keeps the windows' count, lengths and spacing (a toroidal shift)."""
+    s = milepost * M_PER_MI
+    template = np.flatnonzero(near)
+    if template.size == 0:
+        z = np.zeros((0, 0), np.int64)
+        return Placebo(template, np.zeros(0), z, z.astype(bool))
+    span = float(s.max() - s.min())
+    step_m = max(step_m, span / max_copies)
+    offsets = np.arange(step_m, span, step_m)
+    idx = np.zeros((offsets.size, template.size), np.int64)
+    gap = np.full((offsets.size, template.size), np.inf)
+    for c in np.unique(channel[template]):
+        rows = np.flatnonzero(channel == c)
+        order = rows[np.argsort(s[rows], kind="stable")]
+        sc = s[order]
+        lo, width = sc[0], max(sc[-1] - sc[0], step_m)
+        tc = np.flatnonzero(channel[template] == c)
+        target = lo + np.mod(s[template[tc]][None, :] + offsets[:, None] - lo, width)
+        j = np.clip(np.searchsorted(sc, target), 1, sc.size - 1)
+        left = np.abs(target - sc[j - 1]) <= np.abs(sc[j] - target)
+        k = np.where(left, j - 1, j)
+        idx[:, tc] = order[k]
+        gap[:, tc] = np.abs(sc[k] - target)
+    ok = gap <= max_gap_m
+    keep = ~np.any(near[idx] & ok, axis=1)  # a copy must not touch the real windows
+    return Placebo(template, offsets[keep], idx[keep], ok[keep])
+
+
+def local_reductions(z: np.ndarray, v: np.ndarray, column: np.ndarray, folds: Folds,
+                     group: np.ndarray, n_groups: int, placebo: Placebo) -> np.ndarray:
+    """Held-out reduction (%) per placebo copy and group (source): (D, G).
+
+    On each copy the candidate's change pattern ``column`` (the standardised prediction
+    change of its fit, on the template rows) is laid over the shifted rows and scaled, fold by
+    fold, by non-negative least squares on the copy's rows that are fit track of the fold
+    (``folds.fit``), then applied to the copy's rows that are test track of it: the same
+    held-out design as the real windows get, on track where the effect is absent. NaN where a
+    group has no row in the copy."""
+    P = placebo
+    c = column[P.template][None, :]
+    Z = z[P.idx]
+    W = v[P.idx] * P.ok
+    wcz, wcc = W * c * Z, W * c * c
+    test_fold = np.argmax(folds.test, axis=0)[P.idx]  # (D, T)
+    b = np.zeros(Z.shape)
+    for f in range(folds.n_folds):  # a loop over the 5 folds, not over samples
+        fit = folds.fit[f][P.idx]
+        num, den = np.sum(wcz, axis=1, where=fit), np.sum(wcc, axis=1, where=fit)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            beta = np.where(den > 0, np.maximum(num / den, 0.0), 0.0)  # (D,)
+        b = np.where(test_fold == f, beta[:, None], b)
+    after = Z - b * c
+    g = group[P.template]
+    onehot = (g[:, None] == np.arange(n_groups)[None, :]).astype(float)  # (T, G)
+    sb = (W * Z ** 2) @ onehot
+    sa = (W * after ** 2) @ onehot
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(sb > 0, reduction_pct(sb, sa), np.nan)
+
+
+def placebo_p(observed_pct: float, null_pct: np.ndarray, threshold_pct: float) -> float:
+    """One-sided p of "reduction <= threshold" for a local effect against its placebo copies
+    ``null_pct`` (the reductions where the effect is absent): the share of copies at or above
+    ``observed - threshold`` (+1 correction). The copies stand for the statistic's sampling
+    spread, shifted so that its centre is the threshold (a location-shift model)."""
+    null = null_pct[np.isfinite(null_pct)]
+    return float((1 + np.sum(null >= observed_pct - threshold_pct)) / (null.size + 1))
+
+
 # ------------------------------------------------------------------------------ identifiability
 
 

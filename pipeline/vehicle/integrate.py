@@ -2,9 +2,11 @@
 
 Method (docs/vehicle.md has the measurements behind it): classical RK4 with the axle-1 position
 ``x`` as the independent variable (``dq/dx = (dq/dt) / v(x)``) and a fixed step ``h`` that
-divides the output spacing, so outputs fall on steps. The time step ``h / v`` is at most
-``DT_MAX_S`` and ``STABILITY`` x the RK4 stability limit from the eigenvalues of the model
-linearised at the stiffest contact of the track. Each step is checked, for free, by an embedded
+divides the output spacing, so outputs fall on steps (raw loads), or, for loads low-passed
+inside the kernel (production), a step of its own with the filtered loads read between steps.
+The time step ``h / v`` is at most ``DT_MAX_S`` and ``STABILITY`` x the RK4 stability limit from
+the eigenvalues of the model linearised at the stiffest contact of the track (``FILTERED_*``
+when filtered). Each step is checked, for free, by an embedded
 third-order estimate (FSAL) and by the contact state of its stages; the few steps that fail
 (sharp stiffness changes, contact loss) are redone in sub-steps. Track input (stiffness, rail
 level and slope, law fields) is evaluated once per distinct stage position (two per step).
@@ -74,11 +76,20 @@ N_Y = 2 * N_DOF  # kernel state: [q, q'] (x is the independent variable)
 # law (a curve table C) has its own branch: table row j, row weight w, cells per metre of |y|.
 N_INP = 10
 I_KE, I_R, I_RDOT, I_CT, I_GAP, I_BKE, I_K3, I_TJ, I_TW, I_TG = range(N_INP)
-DT_MAX_S = 1.8e-3  # accuracy cap on the time step (docs/vehicle.md: error vs step)
+# Step control (docs/vehicle.md: error against step). Raw loads are read on the steps, so a
+# step's error shows in full: 0.9 of the stability limit, at most 1.8 ms, 20 N local error.
+DT_MAX_S = 1.8e-3  # accuracy cap on the time step
 STABILITY = 0.9  # fraction of the RK4 stability limit used
 N_REFINE = 4  # sub-steps of a step whose error estimate is too large
 N_REFINE_CONTACT = 16  # sub-steps of a step in which a wheel loses or regains contact
 STEP_TOL_N = 20.0  # local error tolerance of a step, as a force (N); see error_weights
+# Filtered loads (production: 25 Hz) forgive what lives above the band, so the step goes
+# nearer the limit and the tolerance is looser: against the reference filtered as a continuous
+# signal the 25 Hz loads err by 40-100 N at 17-30 m/s (target 500 N), as with the raw setting.
+FILTERED_STABILITY = 0.95
+FILTERED_DT_MAX_S = 2.0e-3
+FILTERED_STEP_TOL_N = 50.0
+CHUNK_M = 10_000.0  # default chunk: the 550 m start overlap costs 5.5 % (11 % at 5 km)
 LP_PAD = 15  # odd-extension length of the low-pass, as scipy's sosfiltfilt for two sections
 
 
@@ -227,28 +238,47 @@ def _contact(y, yd, inp, k, F, C):
     return Q
 
 
+# wheel k's side frame (pad) and the sign of its axle's offset from the side frame's centre
+_FRAME_OF_WHEEL = np.array([0, 1, 0, 1, 2, 3, 2, 3])
+_AXLE_SIGN = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
+
+
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _deriv(y, scale, veh, F, C, wedge, inp, out, Qw):
+def _deriv(y, scale, veh, F, C, wedge, inp, out, Qw, Fp):
     """``out = scale * d[q, q']/dt`` for state ``y`` (38,) with track input ``inp`` (7, 8).
 
     ``scale`` = 1/v gives ``d/dx`` (kernel), 1 gives ``d/dt`` (reference wrapper). The wheel
-    loads (N, clipped at zero) go to ``Qw`` (8,). Returns the bit mask of wheels out of
-    contact (the force law clipped at zero).
+    loads (N, clipped at zero) go to ``Qw`` (8,); ``Fp`` (8,) is scratch for the pad forces.
+    Returns the bit mask of wheels out of contact (the force law clipped at zero).
+
+    The eight wheels are one loop over arrays of eight (pads and contacts), which the compiler
+    turns into vector instructions: 31 ns a call here against 62-100 ns for the same equations
+    written side frame by side frame (docs/vehicle.md).
     """
     mc, Jth, Jph, lc, bs = veh[V_MC], veh[V_JTH], veh[V_JPH], veh[V_LC], veh[V_BS]
     mf, Jf, a, mw, g = veh[V_MF], veh[V_JF], veh[V_A], veh[V_MW], veh[V_G]
     ks, cs, kp, cp = veh[V_KS], veh[V_CS], veh[V_KP], veh[V_CP]
     gs = g * scale  # fold the 1/v scale and the divisions by masses into a few products
     smw, smf, sJf = scale / mw, scale / mf, scale / Jf
+    ha = 0.5 * a
     for i in range(N_DOF):
         out[i] = y[N_DOF + i] * scale
+    lost = 0
+    for k in range(8):
+        j = _FRAME_OF_WHEEL[k]
+        xa = ha * _AXLE_SIGN[k]
+        Fp[k] = (kp * (y[3 + j] + xa * y[7 + j] - y[11 + k])
+                 + cp * (y[22 + j] + xa * y[26 + j] - y[30 + k]))
+        Q = _contact(y[11 + k] - inp[I_R, k], y[30 + k] - inp[I_RDOT, k], inp, k, F, C)
+        lost |= np.int64(Q < 0.0) << k
+        Q = max(Q, 0.0)
+        Qw[k] = Q
+        out[30 + k] = gs + (Fp[k] - Q) * smw
     zc, thc, phc = y[0], y[1], y[2]
     zcd, thcd, phcd = y[19], y[20], y[21]
     sFs = 0.0
     mth = 0.0
     mph = 0.0
-    ha = 0.5 * a
-    lost = 0
     for j in range(4):
         xt = lc if j < 2 else -lc
         et = -bs if (j & 1) == 0 else bs
@@ -260,25 +290,9 @@ def _deriv(y, scale, veh, F, C, wedge, inp, out, Qw):
         sFs += Fs
         mth += xt * Fs
         mph += et * Fs
-        zf, thf, zfd, thfd = y[3 + j], y[7 + j], y[22 + j], y[26 + j]
-        sFp = 0.0
-        mFp = 0.0
-        for ax in range(2):
-            k = 4 * (j >> 1) + 2 * ax + (j & 1)
-            xa = ha if ax == 0 else -ha
-            zw = y[11 + k]
-            zwd = y[30 + k]
-            Fp = kp * (zf + xa * thf - zw) + cp * (zfd + xa * thfd - zwd)
-            sFp += Fp
-            mFp -= xa * Fp
-            Q = _contact(zw - inp[I_R, k], zwd - inp[I_RDOT, k], inp, k, F, C)
-            if Q < 0.0:
-                Q = 0.0
-                lost |= 1 << k
-            Qw[k] = Q
-            out[30 + k] = gs + (Fp - Q) * smw
-        out[22 + j] = gs + (Fs - sFp) * smf
-        out[26 + j] = mFp * sJf
+        k0 = 4 * (j >> 1) + (j & 1)  # the frame's leading wheel; its trailing one is k0 + 2
+        out[22 + j] = gs + (Fs - Fp[k0] - Fp[k0 + 2]) * smf
+        out[26 + j] = -ha * (Fp[k0] - Fp[k0 + 2]) * sJf
     out[19] = gs - sFs * (scale / mc)
     out[20] = -mth * (scale / Jth)
     out[21] = -mph * (scale / Jph)
@@ -287,18 +301,15 @@ def _deriv(y, scale, veh, F, C, wedge, inp, out, Qw):
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, beta,
-               wedge):  # fmt: skip
+               wedge, ws, w8, wi):  # fmt: skip
     """``n`` RK4 steps of ``h/n`` from ``y`` (in place) at axle-1 position ``x``: the redo of a
-    step whose error estimate failed or in which a wheel lost or regained contact."""
+    step whose error estimate failed or in which a wheel lost or regained contact. Scratch
+    from the caller (allocating it here cost more than the sub-steps): ``ws`` (5, 38), ``w8``
+    (2, 8), ``wi`` (2, 10, 8)."""
     hs = h / n
-    k1 = np.empty(N_Y)
-    k2 = np.empty(N_Y)
-    k3 = np.empty(N_Y)
-    k4 = np.empty(N_Y)
-    tmp = np.empty(N_Y)
-    Qs = np.empty(8)
-    i0 = np.zeros((N_INP, 8))
-    im = np.zeros((N_INP, 8))
+    k1, k2, k3, k4, tmp = ws[0], ws[1], ws[2], ws[3], ws[4]
+    Qs, Fp = w8[0], w8[1]
+    i0, im = wi[0], wi[1]
     v1 = _speed(x, vconst, vx0, vidx, vtab)
     _inputs(x, v1, veh, off, T, x0, idx, ctl, F, C, beta, i0)
     for s in range(n):
@@ -306,29 +317,32 @@ def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F
         v0 = v1
         vm = _speed(xs + 0.5 * hs, vconst, vx0, vidx, vtab)
         v1 = _speed(xs + hs, vconst, vx0, vidx, vtab)
-        _deriv(y, 1.0 / v0, veh, F, C, wedge, i0, k1, Qs)
+        _deriv(y, 1.0 / v0, veh, F, C, wedge, i0, k1, Qs, Fp)
         _inputs(xs + 0.5 * hs, vm, veh, off, T, x0, idx, ctl, F, C, beta, im)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * hs * k1[i]
-        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2, Qs)
+        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2, Qs, Fp)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * hs * k2[i]
-        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3, Qs)
+        _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3, Qs, Fp)
         _inputs(xs + hs, v1, veh, off, T, x0, idx, ctl, F, C, beta, i0)
         for i in range(N_Y):
             tmp[i] = y[i] + hs * k3[i]
-        _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i0, k4, Qs)
+        _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i0, k4, Qs, Fp)
         for i in range(N_Y):
             y[i] += hs / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F,
-             C, beta, wedge, wtol, nref, lp, Qout, Sout, store):  # fmt: skip
+def _run_one(y0, xb, h, nsteps, nsub, spo, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl,
+             F, C, beta, wedge, wtol, nref, lp, Qout, Sout, store):  # fmt: skip
     """One chunk: RK4 steps of ``h`` from ``y0`` at ``xb``; returns the number of steps refined.
 
-    ``lp`` (``lowpass_coefficients``; empty: off): the wheel loads of every step are kept and
-    low-passed (``_filtfilt``) before they are sampled every ``nsub`` steps (no aliasing).
+    Raw (``lp`` empty): loads (and states when ``store``) every ``nsub`` steps. Filtered
+    (``lp`` from ``lowpass_coefficients``): the wheel loads of every step are kept and
+    low-passed (``_filtfilt``), then read every ``spo`` steps (a real number: output sample
+    ``j`` lies at step ``j * spo``) by cubic interpolation of the filtered series, so the step
+    need not divide the output spacing.
 
     Each step is checked before it is accepted: its last stage ``k4`` against the derivative at
     the new state ``k5`` (which is the next step's first stage, so the check is free) gives
@@ -348,6 +362,10 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
     i1 = np.zeros((N_INP, 8))
     Qk = np.empty(8)  # loads at the newest state: the FSAL stage computes them
     Qs = np.empty(8)
+    Fp = np.empty(8)
+    ws = np.empty((5, N_Y))  # the sub-steps' scratch
+    w8 = np.empty((2, 8))
+    wi = np.zeros((2, N_INP, 8))
     refined = 0
     filt = lp.size > 0
     pad = min(LP_PAD, nsteps) if filt else 0
@@ -355,7 +373,7 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
     dts = np.empty(nsteps + 1 if filt else 1)  # time of each step (s)
     v1 = _speed(xb, vconst, vx0, vidx, vtab)
     _inputs(xb, v1, veh, off, T, x0, idx, ctl, F, C, beta, i1)
-    m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk)
+    m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk, Fp)
     Qout[:, 0] = Qk
     if filt:
         Rq[pad] = Qk
@@ -369,16 +387,16 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
         _inputs(x + h, v1, veh, off, T, x0, idx, ctl, F, C, beta, i1)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * h * k1[i]
-        m2 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2, Qs)
+        m2 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k2, Qs, Fp)
         for i in range(N_Y):
             tmp[i] = y[i] + 0.5 * h * k2[i]
-        m3 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3, Qs)
+        m3 = _deriv(tmp, 1.0 / vm, veh, F, C, wedge, im, k3, Qs, Fp)
         for i in range(N_Y):
             tmp[i] = y[i] + h * k3[i]
-        m4 = _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i1, k4, Qs)
+        m4 = _deriv(tmp, 1.0 / v1, veh, F, C, wedge, i1, k4, Qs, Fp)
         for i in range(N_Y):
             yn[i] = y[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk)  # next step's first stage
+        m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk, Fp)  # next step's first stage
         err = 0.0  # on the wheels' displacements and velocities: they carry every fast mode
         for i in range(Z_W0, N_DOF):
             j = N_DOF + i
@@ -389,29 +407,31 @@ def _run_one(y0, xb, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, v
             yn[:] = y
             n = nref[1] if contact else nref[0]
             _rk4_plain(yn, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F,
-                       C, beta, wedge)  # fmt: skip
-            m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk)
+                       C, beta, wedge, ws, w8, wi)  # fmt: skip
+            m5 = _deriv(yn, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk, Fp)
             refined += 1
         y, yn = yn, y
         m1 = m5
         if filt:
             Rq[pad + s + 1] = Qk
             dts[s] = h / vm
-        if (s + 1) % nsub == 0:
+        if nsub > 0 and (s + 1) % nsub == 0:  # nsub 0: filtered, read off the grid (below)
             j = (s + 1) // nsub
             if not filt:
                 Qout[:, j] = Qk
             if store:
                 Sout[:, j] = y
     if filt and nsteps > 0:
-        _filtfilt(lp, Rq, pad, dts, nsub, Qout)
+        _filtfilt(lp, Rq, pad, dts, spo, Qout)
     return refined
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _filtfilt(lp, X, p, dts, nsub, Qout):
+def _filtfilt(lp, X, p, dts, spo, Qout):
     """``scipy.signal.sosfiltfilt`` of the loads in ``X[p:-p]`` (N, 8), in place, with the
-    kernel's filter ``lp``, sampled every ``nsub``-th into ``Qout`` (8, .): odd extension into
+    kernel's filter ``lp``, read at steps ``j * spo`` into ``Qout[:, j]`` (8, .), by 4-point
+    cubic (Lagrange) interpolation between steps: the filtered loads carry nothing above about
+    50 Hz, so at 500 Hz and more per step the reading errs by < 0.1 N. Odd extension into
     the ``p`` (``LP_PAD``) rows at both ends, forward pass from rest at the first padded value,
     backward pass from rest at the last. Sample ``i`` to ``i+1`` takes ``dts[i]`` s (the
     padding repeats the end intervals): at a constant interval this is sosfiltfilt to
@@ -434,9 +454,22 @@ def _filtfilt(lp, X, p, dts, nsub, Qout):
     _lp_sections(lp, dt[E - 2], c)
     _lp_rest(c, X, E - 1, z)
     _lp_pass(lp, X, dt, E - 2, -1, -1, c, z)  # backward, from rest at the last forward output
-    for i in range(0, N, nsub):
+    for j in range(Qout.shape[1]):
+        u = j * spo
+        i = int(u)
+        t = u - i
+        if t < 1e-9 or i + 2 > N - 1 + p:  # on a step (integer spo) or at the padded end
+            for w in range(8):
+                Qout[w, j] = X[p + min(i, N - 1), w]
+            continue
+        # Lagrange weights at t for nodes -1, 0, 1, 2
+        c0 = -t * (t - 1.0) * (t - 2.0) / 6.0
+        c1 = (t + 1.0) * (t - 1.0) * (t - 2.0) / 2.0
+        c2 = -(t + 1.0) * t * (t - 2.0) / 2.0
+        c3 = (t + 1.0) * t * (t - 1.0) / 6.0
+        r = p + i
         for w in range(8):
-            Qout[w, i // nsub] = X[p + i, w]
+            Qout[w, j] = c0 * X[r - 1, w] + c1 * X[r, w] + c2 * X[r + 1, w] + c3 * X[r + 2, w]
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
@@ -496,11 +529,12 @@ def _lp_rest(c, X, e, z):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def run_chunks(y0, x_begin, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl,
-               F, C, beta, wedge, wtol, nref, lp, store):  # fmt: skip
+def run_chunks(y0, x_begin, h, nsteps, nsub, spo, nout, veh, off, T, x0, idx, vconst, vx0, vidx,
+               vtab, ctl, F, C, beta, wedge, wtol, nref, lp, store):  # fmt: skip
     """Integrate a batch of B chunks; chunk b starts at ``x_begin[b]`` from state ``y0[b]`` (38,)
-    and takes ``nsteps[b]`` RK4 steps of ``h[b]`` m, recording every ``nsub[b]``-th (loads
-    low-passed at every step first when ``lp`` is not empty, see ``_run_one``).
+    and takes ``nsteps[b]`` RK4 steps of ``h[b]`` m, giving ``nout[b]`` output samples: every
+    ``nsub[b]``-th step raw, or, when ``lp`` is not empty, the loads low-passed at every step
+    and read every ``spo[b]`` (real) steps (see ``_run_one``).
 
     The other arguments are ``Kernel.args()``. Returns wheel loads Q (B, 8, n_max) in N,
     states (B, 38, n_max) when ``store`` (else (B, 38, 1)), entries past a chunk's own length
@@ -509,14 +543,14 @@ def run_chunks(y0, x_begin, h, nsteps, nsub, veh, off, T, x0, idx, vconst, vx0, 
     B = y0.shape[0]
     n_max = 0
     for b in range(B):
-        n_max = max(n_max, nsteps[b] // nsub[b] + 1)
+        n_max = max(n_max, nout[b])
     Q = np.full((B, 8, n_max), np.nan)
     S = np.full((B, N_Y, n_max if store else 1), np.nan)
     refined = np.zeros(B, dtype=np.int64)
     for b in range(B):
-        refined[b] = _run_one(y0[b], x_begin[b], h[b], nsteps[b], nsub[b], veh, off, T, x0,
-                              idx, vconst, vx0, vidx, vtab, ctl, F, C, beta, wedge, wtol, nref,
-                              lp, Q[b], S[b], store)  # fmt: skip
+        refined[b] = _run_one(y0[b], x_begin[b], h[b], nsteps[b], nsub[b], spo[b], veh, off, T,
+                              x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, beta, wedge, wtol,
+                              nref, lp, Q[b, :, : nout[b]], S[b], store)  # fmt: skip
     return Q, S, refined
 
 
@@ -529,7 +563,8 @@ def deriv_time(state, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, 
     _inputs(x, v, veh, off, T, x0, idx, ctl, F, C, beta, inp)
     out = np.empty(X_POS + 1)
     Qs = np.empty(8)
-    _deriv(state[:N_Y], 1.0, veh, F, C, wedge, inp, out, Qs)
+    Fp = np.empty(8)
+    _deriv(state[:N_Y], 1.0, veh, F, C, wedge, inp, out, Qs, Fp)
     out[X_POS] = v
     return out
 
@@ -674,9 +709,11 @@ def default_overlap_s(params: VehicleParams, KE_N_per_m: float, decay: float = 1
 class ChunkPlan:
     """How a survey is cut: output grid ``x_m`` and, per chunk c, the output indices it starts
     at (``i_begin``, static start), keeps from (``i_keep``) to (``i_end``, inclusive) and stops
-    at (``i_stop`` >= ``i_end``: a tail for the low-pass), its step ``h_m`` (m), ``nsub`` steps
-    per output sample, ``nsteps`` in all; ``lowpass_hz``: wheel loads low-passed at the step
-    resolution before they are sampled on ``x_m`` (None: raw)."""
+    at (``i_stop`` >= ``i_end``: a tail for the low-pass), its step ``h_m`` (m), ``nsteps``
+    steps in all, and either ``nsub`` (> 0) whole steps per output sample or, for a filtered
+    plan read off the step grid, ``nsub`` 0 and ``steps_per_output`` (real) steps per output
+    sample; ``lowpass_hz``: wheel loads low-passed at the step resolution before they are
+    sampled on ``x_m`` (None: raw)."""
 
     x_m: np.ndarray
     i_begin: np.ndarray
@@ -690,14 +727,23 @@ class ChunkPlan:
     step_tol_N: float = STEP_TOL_N
     lowpass_hz: float | None = None
     KE_hi_N_per_m: float | None = None  # stiffest contact of the whole track (error weights)
+    nsteps: np.ndarray | None = None  # None: (i_stop - i_begin) * nsub
+    steps_per_output: np.ndarray | None = None  # None: nsub
+
+    def __post_init__(self) -> None:
+        if self.nsteps is None:
+            object.__setattr__(self, "nsteps", (self.i_stop - self.i_begin) * self.nsub)
+        if self.steps_per_output is None:
+            object.__setattr__(self, "steps_per_output", self.nsub.astype(np.float64))
 
     @property
     def n_chunks(self) -> int:
         return self.i_begin.size
 
     @property
-    def nsteps(self) -> np.ndarray:
-        return (self.i_stop - self.i_begin) * self.nsub
+    def n_out(self) -> np.ndarray:
+        """Output samples each chunk's kernel call returns (``i_begin`` to ``i_stop``)."""
+        return self.i_stop - self.i_begin + 1
 
 
 def plan_chunks(
@@ -707,21 +753,35 @@ def plan_chunks(
     x_start_m: float,
     x_end_m: float,
     *,
-    chunk_m: float = 5000.0,
+    chunk_m: float = CHUNK_M,
     overlap_m: float | None = None,
     output_dx_m: float = 0.25,
     laws: ForceLaws = BASELINE_LAWS,
-    dt_max_s: float = DT_MAX_S,
-    step_tol_N: float = STEP_TOL_N,
+    dt_max_s: float | None = None,
+    step_tol_N: float | None = None,
     lowpass_hz: float | None = None,
+    on_grid: bool = False,
 ) -> ChunkPlan:
-    """Cut [x_start_m, x_end_m] into chunks (see ``simulate`` for the arguments)."""
+    """Cut [x_start_m, x_end_m] into chunks (see ``simulate`` for the arguments).
+
+    Raw plans, and filtered ones with ``on_grid`` (states stored at the outputs), take a whole
+    number of steps per output sample, the step rounded down to fit (1.63 ms instead of 1.8
+    at 17 m/s). A filtered plan otherwise takes the step itself (``dt`` at the chunk's lowest
+    speed) and reads its filtered loads between steps. ``dt_max_s``, ``step_tol_N`` None: the
+    module's setting for the plan's kind (``DT_MAX_S``/``STEP_TOL_N`` raw, ``FILTERED_*``).
+    """
     if not x_end_m > x_start_m:
         raise ValueError("x_end_m must exceed x_start_m")
     x = output_grid(x_start_m, x_end_m, output_dx_m)
     n = x.size
     KE_hi = max_tangent_stiffness(track, laws, params)
-    dt = min(dt_max_s, STABILITY * rk4_stable_dt(params, KE_hi, laws))
+    filtered = lowpass_hz is not None
+    stability = FILTERED_STABILITY if filtered else STABILITY
+    if dt_max_s is None:
+        dt_max_s = FILTERED_DT_MAX_S if filtered else DT_MAX_S
+    if step_tol_N is None:
+        step_tol_N = FILTERED_STEP_TOL_N if filtered else STEP_TOL_N
+    dt = min(dt_max_s, stability * rk4_stable_dt(params, KE_hi, laws))
     if overlap_m is None:
         v_hi = speed_range(speed_mps, x_start_m, x_end_m)[1]
         overlap_m = v_hi * default_overlap_s(params, float(np.median(track.KE_N_per_m)))
@@ -740,10 +800,16 @@ def plan_chunks(
         v_hi = speed_range(speed_mps, x_start_m, x_end_m)[1]
         tail = int(math.ceil(LOWPASS_TAIL_S * v_hi / output_dx_m))
         i_stop = np.minimum(n - 1, i_end + tail)
-    nsub = np.empty(i_keep.size, dtype=np.int64)
-    for c in range(i_keep.size):
-        v_lo = speed_range(speed_mps, x[i_begin[c]], x[i_stop[c]])[0]
-        nsub[c] = max(1, int(math.ceil(output_dx_m / (v_lo * dt) - 1e-9)))
+    v_lo = np.array([speed_range(speed_mps, x[i_begin[c]], x[i_stop[c]])[0]
+                     for c in range(i_keep.size)])  # a handful of chunks
+    if lowpass_hz is not None and not on_grid:
+        h = v_lo * dt
+        spo = output_dx_m / h
+        # two steps beyond the last output: the 4-point reading's stencil
+        nsteps = np.ceil((i_stop - i_begin) * spo - 1e-9).astype(np.int64) + 2
+        return ChunkPlan(x, i_begin, i_keep, i_end, i_stop, h, np.zeros(i_keep.size, np.int64),
+                         dt, float(overlap_m), step_tol_N, lowpass_hz, KE_hi, nsteps, spo)
+    nsub = np.maximum(1, np.ceil(output_dx_m / (v_lo * dt) - 1e-9)).astype(np.int64)
     return ChunkPlan(
         x, i_begin, i_keep, i_end, i_stop, output_dx_m / nsub, nsub, dt, float(overlap_m),
         step_tol_N, lowpass_hz, KE_hi,
@@ -777,6 +843,8 @@ def run_batch(
     kernel records every step and the loads are low-passed before they are sampled.
     """
     sel = np.asarray(list(chunks), dtype=np.int64)
+    if store_states and (plan.nsub[sel] == 0).any():
+        raise ValueError("states are stored on the output grid only: plan_chunks(on_grid=True)")
     x = plan.x_m
     xb = x[plan.i_begin[sel]]
     k = Kernel(params, track, speed_mps, laws, float(xb.min()), float(x[plan.i_end[sel]].max()))
@@ -789,6 +857,8 @@ def run_batch(
         plan.h_m[sel],
         plan.nsteps[sel],
         plan.nsub[sel],
+        plan.steps_per_output[sel],
+        plan.n_out[sel],
         *k.args(),
         wtol,
         np.array([N_REFINE, N_REFINE_CONTACT]),
@@ -831,12 +901,12 @@ def simulate(
     x_start_m: float,
     x_end_m: float,
     *,
-    chunk_m: float = 5000.0,
+    chunk_m: float = CHUNK_M,
     overlap_m: float | None = None,
     output_dx_m: float = 0.25,
     laws: ForceLaws = BASELINE_LAWS,
-    dt_max_s: float = DT_MAX_S,
-    step_tol_N: float = STEP_TOL_N,
+    dt_max_s: float | None = None,
+    step_tol_N: float | None = None,
     lowpass_hz: float | None = None,
     store_states: bool = False,
     n_threads: int = 1,
@@ -850,7 +920,8 @@ def simulate(
     ``x_start_m``, like ``simulate_reference``). ``overlap_m=None``: the distance covered at
     top speed while the slowest mode decays 1000-fold (``default_overlap_s``, about 22 s, i.e.
     550 m at 25 m/s). Batches of ``batch_size`` chunks run on ``n_threads`` threads.
-    ``dt_max_s``/``step_tol_N``: the step cap and the local error tolerance (module constants).
+    ``dt_max_s``/``step_tol_N``: the step cap (s) and the local error tolerance (N); None: the
+    module's setting (``DT_MAX_S``/``STEP_TOL_N`` raw, ``FILTERED_*`` with ``lowpass_hz``).
     ``lowpass_hz`` (e.g. ``LOWPASS_HZ``): return the wheel loads low-passed (``lowpass_25hz``)
     at the integration step before they are sampled every ``output_dx_m``; sampling first and
     filtering after would fold the loads' content above ``v / (2 output_dx_m)`` into the band
@@ -862,7 +933,7 @@ def simulate(
     plan = plan_chunks(params, track, speed_mps, x_start_m, x_end_m, chunk_m=chunk_m,
                        overlap_m=overlap_m, output_dx_m=output_dx_m, laws=laws,
                        dt_max_s=dt_max_s, step_tol_N=step_tol_N,
-                       lowpass_hz=lowpass_hz)  # fmt: skip
+                       lowpass_hz=lowpass_hz, on_grid=store_states)  # fmt: skip
     batches = [
         range(i, min(i + batch_size, plan.n_chunks)) for i in range(0, plan.n_chunks, batch_size)
     ]
