@@ -705,55 +705,60 @@ def simulation_setup(folder: SurveyFolder, options: ChainOptions, vehicle=None):
 
 def simulate_prepare_step(survey_dir: str | Path, work_dir: str | Path,
                           options: ChainOptions) -> dict:
-    """Track input for both stiffness cases and the batches of the chunk plan."""
+    """Track input for both stiffness cases and the batches of the chunk plan.
+
+    The track is written block by block from the stiffness and geometry files
+    (``simulate.write_track``): memory stays flat with the survey's length. Effects whose
+    spring laws carry fields along the track (cubic_foundation, void) then load it whole to
+    lay those fields (``laws.case_laws``).
+    """
+    import pyarrow.parquet as pq
+
     from pipeline import simulate as sim
+    from pipeline.vehicle import laws as wheel_laws
+    from pipeline.vehicle.model import Track
 
     folder = open_survey(survey_dir)
     work = Path(work_dir)
-    import pyarrow.parquet as pq
-
-    from pipeline.vehicle import laws as wheel_laws
-
-    # Only the columns needed, a rail at a time: memory stays flat with the survey's length.
     stiff_path = work / "derived" / "stiffness.parquet"
     first = pq.ParquetFile(work / "aligned" / "deflection.parquet").read_row_group(
         0, columns=["milepost"])
     layout = sim.Layout(float(first.column("milepost")[0].as_py()) * M_PER_MI,
                         folder.config.sign)
     geo_path = work / "aligned" / "geometry.parquet"
-    geometry = pl.read_parquet(geo_path, columns=["milepost", "profile_left_mm",
-                                                  "profile_right_mm"]
-                               ) if geo_path.exists() else None
-    track = sim.build_track_from_parquet(stiff_path, geometry, layout)
-    del geometry
-    constant_KE = float(pl.scan_parquet(stiff_path).select(
-        pl.col("KE_kN_per_mm").drop_nulls().median()).collect().item())
-    vehicle, laws = simulation_setup(folder, options)
-    # the measured case's u1(x) only for the cubic spring law (case_laws reads it then only)
-    needs_u = any(e.name == "cubic_foundation" for e in options.make_effects())
-    stiff = pl.read_parquet(stiff_path, columns=["rail", "chainage_m", "u_MPa"]
-                            ) if needs_u else None
-    # Spring laws with track fields (cubic_foundation, void) replace the linear law per case.
-    cases = wheel_laws.case_laws(options.make_effects(), stiff, track, constant_KE, layout,
-                                 EI_Nm2=folder.config.rail.EI_Nm2,
-                                 axle_spacing_m=vehicle.axle_spacing_m, base_laws=laws,
-                                 trackstiff=folder.config.trackstiff,
-                                 config_file=folder.rel(folder.root / "survey.toml"))
-    track = cases["measured"].track
-    constant_KE = float(cases["constant"].track.KE_left_kN_per_mm[0])
     track_path = work / "derived" / "track"
-    sim.save_track(track_path, track, layout, sim.speed_profile_from_parquet(stiff_path),
-                   constant_KE)
-    for case, c in cases.items():
-        wheel_laws.save_laws(track_path / f"laws-{case}", c.laws)
-    measured_laws = cases["measured"].laws
-    del cases, track, stiff  # the plan reads the saved (memory-mapped) track
-    info = sim.save_plan(vehicle, track_path, measured_laws, CHUNK_M)
-    n = info["n_chunks"]
-    batches = [list(range(i, min(i + CHUNKS_PER_BATCH, n)))
-               for i in range(0, n, CHUNKS_PER_BATCH)]
+    meta = sim.write_track(track_path, stiff_path, geo_path if geo_path.exists() else None,
+                           layout)
+    vehicle, laws = simulation_setup(folder, options)
+    effects = options.make_effects()
+    constant_KE = meta["constant_KE_kN_per_mm"]
+    if any(e.name in ("cubic_foundation", "void") for e in effects):
+        track, _, speed = sim.load_track(track_path, "measured")
+        # the measured case's u1(x) only for the cubic spring law (case_laws reads it then only)
+        stiff = pl.read_parquet(stiff_path, columns=["rail", "chainage_m", "u_MPa"]
+                                ) if any(e.name == "cubic_foundation" for e in effects) else None
+        cases = wheel_laws.case_laws(effects, stiff, track, constant_KE, layout,
+                                     EI_Nm2=folder.config.rail.EI_Nm2,
+                                     axle_spacing_m=vehicle.axle_spacing_m, base_laws=laws,
+                                     trackstiff=folder.config.trackstiff,
+                                     config_file=folder.rel(folder.root / "survey.toml"))
+        constant_KE = float(cases["constant"].track.KE_left_kN_per_mm[0])
+        m = cases["measured"].track
+        # in memory before the files it may map are rewritten
+        measured = Track(m.x0_m, m.dx_m, *(np.array(a) for a in (
+            m.KE_left_kN_per_mm, m.KE_right_kN_per_mm, m.profile_left_mm, m.profile_right_mm)))
+        speed = (np.array(speed[0]), np.array(speed[1]))
+        case_laws = {case: c.laws for case, c in cases.items()}
+        del cases, m, track, stiff
+        sim.save_track(track_path, measured, layout, speed, constant_KE)
+        del measured
+    else:
+        case_laws = dict.fromkeys(("measured", "constant"), laws)
+    for case, law in case_laws.items():
+        wheel_laws.save_laws(track_path / f"laws-{case}", law)
+    info = sim.save_plan(vehicle, track_path, case_laws["measured"], CHUNK_M, CHUNKS_PER_BATCH)
     summary = {"track": str(track_path), "constant_KE_kN_per_mm": constant_KE,
-               "vehicle": vehicle.name, "batches": batches, **info}
+               "vehicle": vehicle.name, **info}
     _write_json(work / "simulate_prepare.json", summary)
     return summary
 
@@ -774,8 +779,7 @@ def simulate_batch_step(survey_dir: str | Path, work_dir: str | Path, options: C
     out = work / "derived" / "wheel_loads" / f"{case}-{index:04d}.parquet"
     ids = {"survey_id": folder.config.survey_id, "line_id": folder.config.line_id,
            "model_run_id": model_run_id(folder.config.survey_id, inv["key"], "sim")}
-    sim.run_batch_to_parquet(vehicle, Path(prep["track"]), case, prep["batches"][index],
-                             laws, out, ids)
+    sim.run_batch_to_parquet(vehicle, Path(prep["track"]), case, index, laws, out, ids)
     return str(out)
 
 

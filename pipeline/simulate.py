@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import json
 import pickle
-from collections.abc import Callable
+import shutil
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +28,8 @@ import pyarrow.parquet as pq
 from pipeline.survey import M_PER_MI
 from pipeline.vehicle.integrate import LOWPASS_HZ, plan_chunks, run_batch
 from pipeline.vehicle.model import (
+    LAW_CUBIC,
+    LAW_TABULATED,
     WHEEL_NAMES,
     ForceLaws,
     Track,
@@ -64,6 +67,12 @@ def _resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return np.interp(grid, x, y)
 
 
+# Rows fetched for one stretch: (rail or None for geometry, chainage lo, hi) -> frame
+RowsFn = Callable[[str | None, float, float], pl.DataFrame]
+BLOCK_NODES = 1 << 18  # 65.5 km of 0.25 m nodes per block: a block's arrays are a few MB
+MARGIN_M = 50.0  # rows fetched beyond a block, so dropouts bridge across its edges
+
+
 def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: Layout,
                 *, dx_m: float = DX_M, smooth_m: float = SMOOTH_M) -> Track:
     """The measured-stiffness track of one survey on a uniform chainage grid (m).
@@ -72,53 +81,186 @@ def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: 
     without a KE (dropouts, yr <= 0) are bridged linearly. ``geometry``: the aligned geometry
     (``milepost``, ``profile_left_mm``, ``profile_right_mm``), or None for level rails.
     """
+    def rows(rail, lo, hi):
+        if rail is None:
+            return _geometry_rows(geometry, layout, lo, hi)
+        c = pl.col("chainage_m")
+        return stiffness.filter((pl.col("rail") == rail) & (c >= lo) & (c <= hi))
+
     lo_hi = (float(stiffness["chainage_m"].min()), float(stiffness["chainage_m"].max()))
-    return _track(lo_hi, lambda rail: stiffness.filter(pl.col("rail") == rail), geometry,
-                  layout, dx_m, smooth_m)
+    grid = _grid(lo_hi, dx_m)
+    arrays = [np.empty(grid.n) for _ in range(4)]
+    _fill_track(arrays, grid, rows, geometry is not None and geometry.height > 1, dx_m,
+                smooth_m, block_nodes=grid.n)
+    return Track(grid.x0_m, dx_m, *arrays)
 
 
-def build_track_from_parquet(path: Path, geometry: pl.DataFrame | None, layout: Layout,
-                             *, dx_m: float = DX_M, smooth_m: float = SMOOTH_M) -> Track:
-    """``build_track`` from a published-shape stiffness file, one rail's chainage and KE at a
-    time: the survey's whole stiffness table is never in memory (1000 km: 8 M rows)."""
-    lo_hi = pl.scan_parquet(path).select(pl.col("chainage_m").min(),
-                                         pl.col("chainage_m").max().alias("hi")).collect().row(0)
-    return _track(lo_hi, lambda rail: _rail_columns(path, rail, ["chainage_m", "KE_kN_per_mm"]),
-                  geometry, layout, dx_m, smooth_m)
+def write_track(path: Path, stiffness_path: Path, geometry_path: Path | None, layout: Layout,
+                *, dx_m: float = DX_M, smooth_m: float = SMOOTH_M,
+                block_nodes: int = BLOCK_NODES) -> dict:
+    """``build_track`` + ``save_track`` for a published-shape stiffness file, block by block.
+
+    Each block of ``block_nodes`` nodes reads only the stiffness and geometry rows around it
+    (Parquet row groups are skipped by their statistics) and writes its stretch of the
+    memory-mapped ``.npy`` files; the Gaussian smoothing reads a halo beyond the block, so the
+    result equals ``build_track``'s (tests/test_simulate.py). Memory: a block, whatever the
+    survey's length. Also writes the speed profile and ``meta.json`` (``constant_KE_kN_per_mm``
+    the median of the samples' KE, as the standard analysis takes it). Returns the meta.
+    """
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "meta.json").unlink(missing_ok=True)  # written last: the folder is whole with it
+    scan = pl.scan_parquet(stiffness_path)
+    lo_hi = scan.select(pl.col("chainage_m").min(), pl.col("chainage_m").max().alias("hi")
+                        ).collect().row(0)
+    grid = _grid(lo_hi, dx_m)
+    geo = pl.scan_parquet(geometry_path) if geometry_path is not None else None
+
+    def rows(rail, lo, hi):
+        if rail is None:
+            mp = np.sort(layout.milepost(np.array([lo, hi])))
+            return _geometry_rows(geo.filter(pl.col("milepost").is_between(*mp)).collect(),
+                                  layout, lo, hi)
+        c = pl.col("chainage_m")
+        return scan.filter((pl.col("rail") == rail) & (c >= lo) & (c <= hi)).select(
+            "chainage_m", "KE_kN_per_mm").collect()
+
+    files = [path / f"{name}.npy" for name in _TRACK_FILES[:4]]
+    arrays = [np.lib.format.open_memmap(f, mode="w+", dtype=np.float64, shape=(grid.n,))
+              for f in files]
+    has_geo = geo is not None and geo.select(pl.len()).collect().item() > 1
+    _fill_track(arrays, grid, rows, has_geo, dx_m, smooth_m, block_nodes=block_nodes)
+    for a in arrays:
+        a.flush()
+    left = scan.filter(pl.col("rail") == "L")
+    speed = speed_profile_blocks(
+        lambda _, lo, hi: left.filter(pl.col("chainage_m").is_between(lo, hi)).select(
+            "chainage_m", "speed_mps").collect(),
+        left.select(pl.col("chainage_m").min(), pl.col("chainage_m").max().alias("hi")
+                    ).collect().row(0), block_nodes * dx_m)
+    for name, arr in zip(_TRACK_FILES[4:], speed, strict=True):
+        np.save(path / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float64))
+    ke_blocks = lambda: (a[i:i + block_nodes] for a in arrays[:2]  # noqa: E731
+                         for i in range(0, grid.n, block_nodes))
+    samples = lambda: (b.column(0).to_numpy(zero_copy_only=False)  # noqa: E731
+                       for b in pq.ParquetFile(stiffness_path).iter_batches(
+                           batch_size=1 << 17, columns=["KE_kN_per_mm"]))
+    meta = {"x0_m": grid.x0_m, "dx_m": dx_m, "s0_m": layout.s0_m, "sign": layout.sign,
+            "constant_KE_kN_per_mm": streamed_median(samples),
+            "KE_max_kN_per_mm": max(float(b.max()) for b in ke_blocks()),
+            "KE_median_kN_per_mm": streamed_median(ke_blocks)}
+    (path / "meta.json").write_text(json.dumps(meta))
+    return meta
 
 
-def _track(lo_hi: tuple[float, float], rail_rows: Callable[[str], pl.DataFrame],
-           geometry: pl.DataFrame | None, layout: Layout, dx_m: float,
-           smooth_m: float) -> Track:
-    """The track over chainage ``lo_hi`` (m) from each rail's ``chainage_m, KE_kN_per_mm``
-    rows (``rail_rows(rail)``, fetched one rail at a time) and the aligned geometry."""
+@dataclass(frozen=True)
+class _Grid:
+    x0_m: float
+    dx_m: float
+    n: int
+
+    def x(self, i0: int, i1: int) -> np.ndarray:
+        return self.x0_m + self.dx_m * np.arange(i0, i1)
+
+
+def _grid(lo_hi: tuple[float, float], dx_m: float) -> _Grid:
     x0, x1 = float(lo_hi[0]), float(lo_hi[1])
-    grid = x0 + dx_m * np.arange(int(np.floor((x1 - x0) / dx_m)) + 1)
-    ke = {}
-    for rail in ("L", "R"):
-        part = rail_rows(rail)
-        raw = _resample(part["chainage_m"].to_numpy(),
-                        part["KE_kN_per_mm"].to_numpy().astype(float), grid)
-        del part
-        ke[rail] = smooth_stiffness(raw, dx_m, smooth_m)
-    prof = {"L": np.zeros(grid.size), "R": np.zeros(grid.size)}
-    if geometry is not None and geometry.height > 1:
-        gx = layout.chainage(geometry["milepost"].to_numpy())
-        for rail, side in (("L", "left"), ("R", "right")):
-            prof[rail] = _resample(gx, geometry[f"profile_{side}_mm"].to_numpy().astype(float),
-                                   grid)
-    return Track(x0, dx_m, ke["L"], ke["R"], prof["L"], prof["R"])
+    return _Grid(x0, dx_m, int(np.floor((x1 - x0) / dx_m)) + 1)
 
 
-def _rail_columns(path: Path, rail: str, columns: list[str]) -> pl.DataFrame:
-    """Some columns of one rail of a stiffness Parquet file (only those are read)."""
-    return pl.scan_parquet(path).filter(pl.col("rail") == rail).select(columns).collect()
+def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometry: bool,
+                dx_m: float, smooth_m: float, *, block_nodes: int) -> None:
+    """KE left/right (smoothed) and profile left/right into ``arrays`` (4 x grid.n), a block
+    of nodes at a time. The smoothing kernel reaches ``halo`` nodes: each block is computed
+    over its nodes plus a halo each side (reflecting only at the track's own ends), so a
+    block's values equal a whole-track computation's."""
+    sigma = 0.5 * smooth_m / dx_m
+    halo = int(4.0 * sigma + 0.5) + 2  # gaussian_filter1d's radius at truncate=4, and spare
+    for b0 in range(0, grid.n, block_nodes):
+        b1 = min(grid.n, b0 + block_nodes)
+        h0, h1 = max(0, b0 - halo), min(grid.n, b1 + halo)
+        x = grid.x(h0, h1)
+        for k, rail in enumerate(("L", "R")):
+            part = _bracketing_rows(rows, rail, x[0], x[-1], "KE_kN_per_mm")
+            raw = _resample(part["chainage_m"].to_numpy(),
+                            part["KE_kN_per_mm"].to_numpy().astype(float), x)
+            ke = smooth_stiffness(raw, dx_m, smooth_m)[b0 - h0: b1 - h0]
+            if not (np.isfinite(ke).all() and (ke > 0).all()):
+                raise ValueError(f"rail {rail}: no positive KE to lay the track with")
+            arrays[k][b0:b1] = ke
+        xb = grid.x(b0, b1)
+        for k, side in ((2, "left"), (3, "right")):
+            if not has_geometry:
+                arrays[k][b0:b1] = 0.0
+                continue
+            part = _bracketing_rows(rows, None, xb[0], xb[-1], f"profile_{side}_mm")
+            arrays[k][b0:b1] = _resample(part["chainage_m"].to_numpy(),
+                                         part[f"profile_{side}_mm"].to_numpy().astype(float),
+                                         xb)
 
 
-def speed_profile_from_parquet(path: Path, smooth_m: float = 50.0) -> tuple[np.ndarray, ...]:
-    """``speed_profile`` reading only the left rail's chainage and speed."""
-    return speed_profile(_rail_columns(path, "L", ["rail", "chainage_m", "speed_mps"]),
-                         smooth_m)
+def _bracketing_rows(rows: RowsFn, rail: str | None, lo: float, hi: float,
+                     column: str) -> pl.DataFrame:
+    """Rows around [lo, hi] (chainage, m) with a finite ``column`` on both sides of the
+    stretch if the survey has any: the margin doubles until it has (long dropouts), so
+    linear bridging inside the stretch is what the whole survey's would be."""
+    margin = MARGIN_M
+    while True:
+        part = rows(rail, lo - margin, hi + margin)
+        ok = part.filter(pl.col(column).is_not_null() & pl.col(column).is_not_nan())
+        x = ok["chainage_m"]
+        if ok.height and x.min() <= lo and x.max() >= hi:
+            return part
+        if margin > 1e7:  # the survey's end: np.interp holds the end value, as build_track
+            return part
+        margin *= 4.0
+
+
+def _geometry_rows(geometry: pl.DataFrame | None, layout: Layout, lo: float,
+                   hi: float) -> pl.DataFrame:
+    """Aligned geometry rows with chainage in [lo, hi] (m), with a ``chainage_m`` column."""
+    if geometry is None:
+        return pl.DataFrame({"chainage_m": [], "profile_left_mm": [], "profile_right_mm": []})
+    g = geometry.with_columns(chainage_m=pl.Series(layout.chainage(
+        geometry["milepost"].to_numpy())))
+    return g.filter(pl.col("chainage_m").is_between(lo, hi))
+
+
+def streamed_median(blocks: Callable[[], Iterable[np.ndarray]], bins: int = 1 << 16) -> float:
+    """The median of the finite values the iterable ``blocks()`` yields (called three times):
+    range, then a histogram, then the values of the one or two bins holding the middle ranks,
+    sorted. Exact (the mean of the two middle values for an even count, as polars and numpy),
+    in memory of a block. NaN when there is no finite value."""
+    lo, hi, n = np.inf, -np.inf, 0
+    for b in blocks():
+        b = np.asarray(b, dtype=np.float64)
+        b = b[np.isfinite(b)]
+        if b.size:
+            lo, hi, n = min(lo, float(b.min())), max(hi, float(b.max())), n + b.size
+    if n == 0:
+        return float("nan")
+    if hi == lo:
+        return lo
+    scale = bins / (hi - lo)
+
+    def bin_of(b: np.ndarray) -> np.ndarray:
+        return np.minimum(((b - lo) * scale).astype(np.int64), bins - 1)
+
+    counts = np.zeros(bins, dtype=np.int64)
+    for b in blocks():
+        b = np.asarray(b, dtype=np.float64)
+        counts += np.bincount(bin_of(b[np.isfinite(b)]), minlength=bins)
+    cum = np.cumsum(counts)
+    ranks = ((n - 1) // 2, n // 2)
+    first = [int(np.searchsorted(cum, r, side="right")) for r in ranks]
+    keep = []
+    for b in blocks():
+        b = np.asarray(b, dtype=np.float64)
+        b = b[np.isfinite(b)]
+        i = bin_of(b)
+        keep.append(b[(i >= first[0]) & (i <= first[1])])
+    vals = np.sort(np.concatenate(keep))
+    before = int(cum[first[0] - 1]) if first[0] > 0 else 0
+    return float(0.5 * (vals[ranks[0] - before] + vals[ranks[1] - before]))
 
 
 def constant_track(track: Track, KE_kN_per_mm: float) -> Track:
@@ -130,11 +272,25 @@ def constant_track(track: Track, KE_kN_per_mm: float) -> Track:
 
 def speed_profile(stiffness: pl.DataFrame, smooth_m: float = 50.0) -> tuple[np.ndarray, ...]:
     """The run's true speed against chainage, smoothed over ``smooth_m`` (``(x_m, v_mps)``)."""
-    left = stiffness.filter(pl.col("rail") == "L").sort("chainage_m")
-    x = left["chainage_m"].to_numpy()
-    v = left["speed_mps"].to_numpy()
-    grid = np.arange(x[0], x[-1], 5.0)
-    vg = _resample(x, v, grid)
+    left = stiffness.filter(pl.col("rail") == "L")
+    c = pl.col("chainage_m")
+    return speed_profile_blocks(
+        lambda _, lo, hi: left.filter((c >= lo) & (c <= hi)),
+        (float(left["chainage_m"].min()), float(left["chainage_m"].max())), np.inf, smooth_m)
+
+
+def speed_profile_blocks(rows: RowsFn, lo_hi: tuple[float, float], block_m: float,
+                         smooth_m: float = 50.0) -> tuple[np.ndarray, ...]:
+    """``speed_profile`` from the left rail's rows (``chainage_m``, ``speed_mps``) fetched a
+    stretch of ``block_m`` (m) at a time by ``rows(None, lo, hi)``: the 5 m grid is small, the
+    rows are not (1000 km: 4 M)."""
+    grid = np.arange(lo_hi[0], lo_hi[1], 5.0)
+    vg = np.empty(grid.size)
+    per = grid.size if not np.isfinite(block_m) else max(1, int(block_m / 5.0))
+    for i in range(0, grid.size, per):
+        g = grid[i:i + per]
+        part = _bracketing_rows(rows, None, g[0], g[-1], "speed_mps")
+        vg[i:i + per] = _resample(part["chainage_m"].to_numpy(), part["speed_mps"].to_numpy(), g)
     n = max(1, int(smooth_m / 5.0))
     kernel = np.ones(n) / n
     vs = np.convolve(np.pad(vg, (n // 2, n - 1 - n // 2), mode="edge"), kernel, mode="valid")
@@ -147,35 +303,54 @@ _TRACK_FILES = ("KE_left", "KE_right", "profile_left", "profile_right", "speed_x
 def save_track(path: Path, track: Track, layout: Layout, speed: tuple[np.ndarray, ...],
                constant_KE: float) -> None:
     """The simulation input in a folder: one ``.npy`` per array (memory-mapped when loaded,
-    so every batch task shares the pages instead of reading its own copy) and ``meta.json``."""
+    so every batch task shares the pages instead of reading its own copy) and ``meta.json``
+    (as ``write_track`` writes it)."""
     path.mkdir(parents=True, exist_ok=True)
+    (path / "meta.json").unlink(missing_ok=True)
     arrays = (track.KE_left_kN_per_mm, track.KE_right_kN_per_mm, track.profile_left_mm,
               track.profile_right_mm, speed[0], speed[1])
     for name, arr in zip(_TRACK_FILES, arrays, strict=True):
         np.save(path / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float64))
+    ke = np.concatenate([track.KE_left_kN_per_mm, track.KE_right_kN_per_mm])
     (path / "meta.json").write_text(json.dumps({
         "x0_m": track.x0_m, "dx_m": track.dx_m, "s0_m": layout.s0_m, "sign": layout.sign,
-        "constant_KE_kN_per_mm": constant_KE}))
+        "constant_KE_kN_per_mm": constant_KE, "KE_max_kN_per_mm": float(ke.max()),
+        "KE_median_kN_per_mm": float(np.median(ke))}))
 
 
-def load_track(path: Path, case: str) -> tuple[Track, Layout, tuple[np.ndarray, ...]]:
-    """The track of one stiffness case (``measured`` or ``constant``) saved by save_track."""
-    meta = json.loads((path / "meta.json").read_text())
+def track_meta(path: Path) -> dict:
+    """``meta.json`` of a saved track."""
+    return json.loads((path / "meta.json").read_text())
+
+
+def load_track(path: Path, case: str, window_m: tuple[float, float] | None = None
+               ) -> tuple[Track, Layout, tuple[np.ndarray, ...]]:
+    """The track of one stiffness case (``measured`` or ``constant``) saved by save_track or
+    write_track: memory-mapped, not read (it was checked when written), or with ``window_m``
+    (chainage lo, hi in m) a copy of the nodes covering that stretch only, so a batch costs
+    its stretch whatever the survey's length."""
+    meta = track_meta(path)
     a = {name: np.load(path / f"{name}.npy", mmap_mode="r") for name in _TRACK_FILES}
-    track = Track(meta["x0_m"], meta["dx_m"], a["KE_left"], a["KE_right"], a["profile_left"],
-                  a["profile_right"])
+    track = Track.trusted(meta["x0_m"], meta["dx_m"], a["KE_left"], a["KE_right"],
+                          a["profile_left"], a["profile_right"])
+    if window_m is not None:
+        track = track.window(track.window_nodes(*window_m))
     if case == "constant":
         track = constant_track(track, meta["constant_KE_kN_per_mm"])
     return track, Layout(meta["s0_m"], meta["sign"]), (a["speed_x"], a["speed_v"])
 
 
-def plan(params: VehicleParams, track: Track, speed, laws: ForceLaws, chunk_m: float):
-    """The chunk plan over the whole track (axle 1 from where wheel 4 is on the track)."""
+def plan(params: VehicleParams, track: Track, speed, laws: ForceLaws, chunk_m: float,
+         KE_hi_N_per_m: float | None = None, KE_typical_N_per_m: float | None = None):
+    """The chunk plan over the whole track (axle 1 from where wheel 4 is on the track).
+    ``KE_hi_N_per_m``/``KE_typical_N_per_m``: the stiffest contact and the median KE if known
+    (a saved track's meta), so that planning reads nothing of the track's arrays."""
     behind = 2 * params.l_c + params.axle_spacing_m
     x_start = track.x0_m + behind
     x_end = track.x0_m + track.dx_m * (track.n - 1)
     return plan_chunks(params, track, speed, x_start, x_end, chunk_m=chunk_m,
-                       output_dx_m=DX_M, laws=laws, lowpass_hz=LOWPASS_HZ)
+                       output_dx_m=DX_M, laws=laws, lowpass_hz=LOWPASS_HZ,
+                       KE_hi_N_per_m=KE_hi_N_per_m, KE_typical_N_per_m=KE_typical_N_per_m)
 
 
 def wheel_load_table(x_m: np.ndarray, Q_N: np.ndarray, speed_v: np.ndarray, params,
@@ -211,27 +386,42 @@ def wheel_load_table(x_m: np.ndarray, Q_N: np.ndarray, speed_v: np.ndarray, para
     return pa.table([cols[f.name] for f in schema], schema=schema)
 
 
-def save_plan(params: VehicleParams, track_path: Path, laws: ForceLaws, chunk_m: float) -> dict:
+def save_plan(params: VehicleParams, track_path: Path, laws: ForceLaws, chunk_m: float,
+              chunks_per_batch: int) -> dict:
     """Plan the chunks once (both cases share it: the step comes from the stiffest KE of the
-    measured track, which the constant case does not exceed) and keep it beside the track."""
+    measured track, which the constant case does not exceed) and cut it into batches, each
+    saved as its own small plan (``batches/NNNN.pkl``: a batch loads its chunks, not the
+    survey's whole output grid). Returns ``n_chunks``, ``km`` and ``batches`` (chunk indices)."""
     track, _, speed = load_track(track_path, "measured")
-    p = plan(params, track, speed, laws, chunk_m)
-    with open(track_path / "plan.pkl", "wb") as fh:
-        pickle.dump(p, fh)
-    return {"n_chunks": int(len(p.i_keep)), "km": float((p.x_m[-1] - p.x_m[0]) / 1000.0)}
+    meta = track_meta(track_path)
+    linear = laws.law_id not in (LAW_CUBIC, LAW_TABULATED)  # tangent = KE: the meta's maximum
+    p = plan(params, track, speed, laws, chunk_m,
+             KE_hi_N_per_m=meta["KE_max_kN_per_mm"] * 1e6 if linear else None,
+             KE_typical_N_per_m=meta["KE_median_kN_per_mm"] * 1e6)
+    n = p.n_chunks
+    batches = [list(range(i, min(i + chunks_per_batch, n))) for i in range(0, n, chunks_per_batch)]
+    folder = track_path / "batches"
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    for i, b in enumerate(batches):
+        with open(folder / f"{i:04d}.pkl", "wb") as fh:
+            pickle.dump(p.subset(b), fh)
+    return {"n_chunks": int(n), "km": float((p.x_m[-1] - p.x_m[0]) / 1000.0),
+            "batches": batches}
 
 
-def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, batch: list[int],
+def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, index: int,
                          laws: ForceLaws, out_path: Path, ids: dict) -> int:
-    """Integrate chunks ``batch`` of the saved plan for one case; write their wheel loads."""
-    track, layout, speed = load_track(track_path, case)
-    with open(track_path / "plan.pkl", "rb") as fh:
+    """Integrate batch ``index`` of the saved plan for one case; write its wheel loads."""
+    with open(track_path / "batches" / f"{index:04d}.pkl", "rb") as fh:
         p = pickle.load(fh)
     # Only the batch's stretch of the (memory-mapped) track is read: axle 1's range, the car
     # behind it, a metre of slack.
-    lo = p.x_m[p.i_begin[batch].min()] - wheel_offsets_m(params)[-1] - 1.0
-    nodes = track.window_nodes(lo, p.x_m[p.i_stop[batch].max()] + 1.0)
-    results = run_batch(params, track.window(nodes), speed, p, batch, laws=laws.window(nodes))
+    lo = p.x_m[p.i_begin.min()] - wheel_offsets_m(params)[-1] - 1.0
+    window = (lo, p.x_m[p.i_stop.max()] + 1.0)
+    track, layout, speed = load_track(track_path, case, window)
+    laws = laws.window(Track.trusted(*_meta_grid(track_path)).window_nodes(*window))
+    results = run_batch(params, track, speed, p, range(p.n_chunks), laws=laws)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(".tmp")
     rows = 0
@@ -240,7 +430,7 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, bat
     schema = wh.WHEEL_LOADS.arrow_schema()
     strings = [f.name for f in schema if pa.types.is_string(f.type)]
     with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=strings) as writer:
-        for c in batch:
+        for c in range(p.n_chunks):
             r = results.pop(c)
             sl = slice(p.i_keep[c], p.i_end[c] + 1)
             x = p.x_m[sl]
@@ -250,6 +440,14 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, bat
             rows += table.num_rows
     tmp.replace(out_path)  # a part exists only when whole (the flow's cache trusts it)
     return rows
+
+
+def _meta_grid(track_path: Path) -> tuple:
+    """``(x0_m, dx_m, *arrays)`` of a saved track with its KE arrays memory-mapped: enough
+    for ``Track.trusted(...).window_nodes`` without reading them."""
+    meta = track_meta(track_path)
+    a = [np.load(track_path / f"{name}.npy", mmap_mode="r") for name in _TRACK_FILES[:4]]
+    return meta["x0_m"], meta["dx_m"], *a
 
 
 def write_meta(path: Path, meta: dict) -> None:

@@ -83,3 +83,77 @@ def test_void_effect_changes_wheel_loads_only_at_its_interval(tmp_path):
     assert diff.to_numpy()[near].max() > 2.0  # kN: a 2 mm gap over 5 m is felt
     assert diff.to_numpy()[far].max() < 0.05  # and nothing changes 300 m away
     assert base["survey_id"]
+
+
+def _stiffness_and_geometry(tmp_path):
+    """Both rails' KE samples every ~0.25 m over 3 km with scattered dropouts and one 300 m
+    dropout across a block edge (longer than the rows fetched beyond a block), and a
+    geometry car whose mileposts run against the chainage (sign -1)."""
+    from pipeline.simulate import Layout
+
+    rng = np.random.default_rng(5)
+    frames = []
+    for rail in ("L", "R"):
+        x = np.sort(rng.uniform(0.0, 3000.0, 12000))
+        ke = 60.0 + 20.0 * np.sin(x / 40.0) + rng.normal(0.0, 3.0, x.size)
+        ke[rng.random(x.size) < 0.05] = np.nan
+        ke[(x > 1100.0) & (x < 1400.0)] = np.nan
+        frames.append(pl.DataFrame({"rail": rail, "chainage_m": x, "KE_kN_per_mm": ke,
+                                    "speed_mps": 20.0 + x / 1000.0}))
+    stiff = pl.concat(frames).with_columns(
+        pl.col("KE_kN_per_mm").fill_nan(None))
+    layout = Layout(s0_m=150.0 * 1609.344, sign=-1)
+    gx = np.arange(-20.0, 3020.0, 0.3)
+    geo = pl.DataFrame({"milepost": layout.milepost(gx)[::-1],
+                        "profile_left_mm": np.sin(gx / 7.0)[::-1],
+                        "profile_right_mm": np.cos(gx / 9.0)[::-1]})
+    stiff.write_parquet(tmp_path / "stiffness.parquet", row_group_size=2000)
+    geo.write_parquet(tmp_path / "geometry.parquet", row_group_size=2000)
+    return stiff, geo, layout
+
+
+def test_streamed_track_equals_the_in_memory_build(tmp_path):
+    """write_track lays the track block by block from the files (memory flat with length);
+    it must give build_track's arrays, here with 250 m blocks so that halos, a long dropout
+    across a block edge and reversed geometry mileposts are all crossed. Equal to rounding
+    (same operations on the same neighbours)."""
+    from pipeline.simulate import build_track, load_track, speed_profile, write_track
+
+    stiff, geo, layout = _stiffness_and_geometry(tmp_path)
+    whole = build_track(stiff, geo, layout)
+    meta = write_track(tmp_path / "track", tmp_path / "stiffness.parquet",
+                       tmp_path / "geometry.parquet", layout, block_nodes=1000)
+    streamed, _, speed = load_track(tmp_path / "track", "measured")
+    assert streamed.n == whole.n and streamed.x0_m == whole.x0_m
+    for name in ("KE_left_kN_per_mm", "KE_right_kN_per_mm", "profile_left_mm",
+                 "profile_right_mm"):
+        np.testing.assert_allclose(getattr(streamed, name), getattr(whole, name), rtol=1e-12,
+                                   atol=1e-12, err_msg=name)
+    ref_speed = speed_profile(stiff)
+    np.testing.assert_allclose(speed[0], ref_speed[0])
+    np.testing.assert_allclose(speed[1], ref_speed[1], rtol=1e-12)
+    assert meta["constant_KE_kN_per_mm"] == pytest.approx(
+        float(stiff["KE_kN_per_mm"].drop_nulls().median()), rel=1e-14)
+    ke = np.concatenate([whole.KE_left_kN_per_mm, whole.KE_right_kN_per_mm])
+    assert meta["KE_median_kN_per_mm"] == pytest.approx(float(np.median(ke)), rel=1e-14)
+    assert meta["KE_max_kN_per_mm"] == pytest.approx(float(ke.max()), rel=1e-14)
+    # the constant case of a window: the survey's median KE, the window's rails
+    const, _, _ = load_track(tmp_path / "track", "constant", (500.0, 800.0))
+    assert np.all(const.KE_left_kN_per_mm == meta["constant_KE_kN_per_mm"])
+    i0 = round((const.x0_m - whole.x0_m) / whole.dx_m)
+    np.testing.assert_allclose(const.profile_left_mm,
+                               whole.profile_left_mm[i0:i0 + const.n], rtol=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 10_000, 10_001])
+def test_streamed_median_is_exact(n):
+    """The median in three passes over blocks equals numpy's, ties and NaNs included."""
+    from pipeline.simulate import streamed_median
+
+    rng = np.random.default_rng(n)
+    x = np.round(rng.normal(50.0, 10.0, n), 1)  # many ties
+    x[rng.random(n) < 0.1] = np.nan
+    blocks = lambda: (x[i:i + 333] for i in range(0, n, 333))  # noqa: E731
+    finite = x[np.isfinite(x)]
+    expected = float(np.median(finite)) if finite.size else np.nan
+    assert streamed_median(blocks) == pytest.approx(expected, rel=0, abs=0, nan_ok=True)

@@ -740,6 +740,18 @@ class ChunkPlan:
     def n_chunks(self) -> int:
         return self.i_begin.size
 
+    def subset(self, chunks) -> ChunkPlan:
+        """The plan of chunks ``chunks`` only, renumbered from 0, its output grid cut to their
+        span (a batch's plan: it carries its stretch of the grid, not the survey's)."""
+        from dataclasses import replace
+
+        sel = np.asarray(list(chunks), dtype=np.int64)
+        lo, hi = int(self.i_begin[sel].min()), int(self.i_stop[sel].max()) + 1
+        return replace(self, x_m=np.array(self.x_m[lo:hi]), i_begin=self.i_begin[sel] - lo,
+                       i_keep=self.i_keep[sel] - lo, i_end=self.i_end[sel] - lo,
+                       i_stop=self.i_stop[sel] - lo, h_m=self.h_m[sel], nsub=self.nsub[sel],
+                       nsteps=self.nsteps[sel], steps_per_output=self.steps_per_output[sel])
+
     @property
     def n_out(self) -> np.ndarray:
         """Output samples each chunk's kernel call returns (``i_begin`` to ``i_stop``)."""
@@ -761,6 +773,8 @@ def plan_chunks(
     step_tol_N: float | None = None,
     lowpass_hz: float | None = None,
     on_grid: bool = False,
+    KE_hi_N_per_m: float | None = None,
+    KE_typical_N_per_m: float | None = None,
 ) -> ChunkPlan:
     """Cut [x_start_m, x_end_m] into chunks (see ``simulate`` for the arguments).
 
@@ -769,12 +783,14 @@ def plan_chunks(
     at 17 m/s). A filtered plan otherwise takes the step itself (``dt`` at the chunk's lowest
     speed) and reads its filtered loads between steps. ``dt_max_s``, ``step_tol_N`` None: the
     module's setting for the plan's kind (``DT_MAX_S``/``STEP_TOL_N`` raw, ``FILTERED_*``).
+    ``KE_hi_N_per_m`` (stiffest contact tangent, N/m) and ``KE_typical_N_per_m`` (the median
+    KE, for the overlap): computed from ``track`` and ``laws`` when None.
     """
     if not x_end_m > x_start_m:
         raise ValueError("x_end_m must exceed x_start_m")
     x = output_grid(x_start_m, x_end_m, output_dx_m)
     n = x.size
-    KE_hi = max_tangent_stiffness(track, laws, params)
+    KE_hi = KE_hi_N_per_m or max_tangent_stiffness(track, laws, params)
     filtered = lowpass_hz is not None
     stability = FILTERED_STABILITY if filtered else STABILITY
     if dt_max_s is None:
@@ -784,7 +800,8 @@ def plan_chunks(
     dt = min(dt_max_s, stability * rk4_stable_dt(params, KE_hi, laws))
     if overlap_m is None:
         v_hi = speed_range(speed_mps, x_start_m, x_end_m)[1]
-        overlap_m = v_hi * default_overlap_s(params, float(np.median(track.KE_N_per_m)))
+        KE_typ = KE_typical_N_per_m or float(np.median(track.KE_N_per_m))
+        overlap_m = v_hi * default_overlap_s(params, KE_typ)
     per = n if not np.isfinite(chunk_m) else max(1, int(round(chunk_m / output_dx_m)))
     if not np.isfinite(overlap_m):  # an undamped model never forgets its start
         overlap_m = x_end_m - x_start_m

@@ -118,6 +118,16 @@ class Track:
             object.__setattr__(self, f, a)
 
     @classmethod
+    def trusted(cls, x0_m: float, dx_m: float, *arrays: np.ndarray) -> Track:
+        """A track over arrays already checked (a saved track, memory-mapped): no pass over
+        them, so opening a long track reads none of it."""
+        track = object.__new__(cls)
+        for name, value in zip(("x0_m", "dx_m", *_TRACK_ARRAYS), (x0_m, dx_m, *arrays),
+                               strict=True):
+            object.__setattr__(track, name, value)
+        return track
+
+    @classmethod
     def uniform(cls, KE_kN_per_mm: float, x0_m: float, x1_m: float, dx_m: float = 0.25) -> Track:
         """Level track of constant stiffness ``KE_kN_per_mm`` on both rails over [x0_m, x1_m]."""
         n = int(np.ceil((x1_m - x0_m) / dx_m)) + 1
