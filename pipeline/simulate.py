@@ -101,8 +101,9 @@ def write_track(path: Path, stiffness_path: Path, geometry_path: Path | None, la
     """``build_track`` + ``save_track`` for a published-shape stiffness file, block by block.
 
     Each block of ``block_nodes`` nodes reads only the stiffness and geometry rows around it
-    (Parquet row groups are skipped by their statistics) and writes its stretch of the
-    memory-mapped ``.npy`` files; the Gaussian smoothing reads a halo beyond the block, so the
+    (Parquet row groups are skipped by their statistics) and appends its stretch to the
+    ``.npy`` files (plain writes, not a memory map, whose written pages would stay resident in
+    the process); the Gaussian smoothing reads a halo beyond the block, so the
     result equals ``build_track``'s (tests/test_simulate.py). Memory: a block, whatever the
     survey's length. Also writes the speed profile and ``meta.json`` (``constant_KE_kN_per_mm``
     the median of the samples' KE, as the standard analysis takes it). Returns the meta.
@@ -124,13 +125,11 @@ def write_track(path: Path, stiffness_path: Path, geometry_path: Path | None, la
         return scan.filter((pl.col("rail") == rail) & (c >= lo) & (c <= hi)).select(
             "chainage_m", "KE_kN_per_mm").collect()
 
-    files = [path / f"{name}.npy" for name in _TRACK_FILES[:4]]
-    arrays = [np.lib.format.open_memmap(f, mode="w+", dtype=np.float64, shape=(grid.n,))
-              for f in files]
+    arrays = [_NpyAppender(path / f"{name}.npy", grid.n) for name in _TRACK_FILES[:4]]
     has_geo = geo is not None and geo.select(pl.len()).collect().item() > 1
     _fill_track(arrays, grid, rows, has_geo, dx_m, smooth_m, block_nodes=block_nodes)
     for a in arrays:
-        a.flush()
+        a.close()
     left = scan.filter(pl.col("rail") == "L")
     speed = speed_profile_blocks(
         lambda _, lo, hi: left.filter(pl.col("chainage_m").is_between(lo, hi)).select(
@@ -139,7 +138,7 @@ def write_track(path: Path, stiffness_path: Path, geometry_path: Path | None, la
                     ).collect().row(0), block_nodes * dx_m)
     for name, arr in zip(_TRACK_FILES[4:], speed, strict=True):
         np.save(path / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float64))
-    ke_blocks = lambda: (a[i:i + block_nodes] for a in arrays[:2]  # noqa: E731
+    ke_blocks = lambda: (a.read(i, block_nodes) for a in arrays[:2]  # noqa: E731
                          for i in range(0, grid.n, block_nodes))
     samples = lambda: (b.column(0).to_numpy(zero_copy_only=False)  # noqa: E731
                        for b in pq.ParquetFile(stiffness_path).iter_batches(
@@ -150,6 +149,34 @@ def write_track(path: Path, stiffness_path: Path, geometry_path: Path | None, la
             "KE_median_kN_per_mm": streamed_median(ke_blocks)}
     (path / "meta.json").write_text(json.dumps(meta))
     return meta
+
+
+class _NpyAppender:
+    """A float64 ``.npy`` file of ``n`` values written front to back (``w[b0:b1] = block``,
+    blocks in order), and read back a block at a time (``read``) without a memory map."""
+
+    def __init__(self, path: Path, n: int) -> None:
+        self.path, self.n, self._next = path, n, 0
+        self._fh = open(path, "wb")
+        np.lib.format.write_array_header_1_0(
+            self._fh, {"descr": "<f8", "fortran_order": False, "shape": (n,)})
+        self._offset = self._fh.tell()
+
+    def __setitem__(self, sl: slice, values) -> None:
+        if sl.start != self._next:
+            raise ValueError("blocks must be written in order")
+        block = np.broadcast_to(np.asarray(values, dtype="<f8"), (sl.stop - sl.start,))
+        self._fh.write(np.ascontiguousarray(block).tobytes())
+        self._next = sl.stop
+
+    def close(self) -> None:
+        self._fh.close()
+        if self._next != self.n:
+            raise ValueError(f"{self.path}: {self._next} of {self.n} values written")
+
+    def read(self, start: int, count: int) -> np.ndarray:
+        return np.fromfile(self.path, dtype="<f8", count=min(count, self.n - start),
+                           offset=self._offset + 8 * start)
 
 
 @dataclass(frozen=True)
