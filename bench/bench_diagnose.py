@@ -3,6 +3,7 @@ seeds, the error staircase, and timings. Prints Markdown (date, machine).
 
     .venv/bin/python bench/bench_diagnose.py [--km 4] [--out /tmp/bench_diagnose]
         [--only cubic_foundation,void] [--clean 10] [--timing-km 12] [--no-matrix]
+        [--fake-voids 10]
 
 Each case: a synthetic survey (``pipeline.synth``, validation run and extra pass, seeded
 parameters spread over their ranges), the chain (ingest, align, invert, track, compare), then
@@ -58,13 +59,17 @@ def machine() -> str:
     return f"{platform.node()}, {os.cpu_count()} cores, {cpu}, Python {platform.python_version()}"
 
 
+# survey.toml's [trackstiff.void] table: its header and every line up to the next header
+VOID_SECTION = re.compile(r"\n\[trackstiff\.void\]\n(?:(?!\[)[^\n]*(?:\n|$))*")
+
+
 def void_intervals_to_toml(root: Path, truth: dict) -> None:
     """Give the survey its void intervals (the stretches a user suspects of hanging ties):
     ``[trackstiff.void] intervals`` from the truth, gaps left to the fit."""
     iv = truth["hidden_effect"]["params"].get("intervals") or []
     rows = [[round(f["milepost_start"], 6), round(f["milepost_end"], 6)] for f in iv]
     text = (root / "survey.toml").read_text()
-    text = re.sub(r"\n\[trackstiff\.void\][^\[]*", "", text)
+    text = VOID_SECTION.sub("", text)
     text += "\n[trackstiff.void]\nintervals = " + json.dumps(rows) + "\n"
     (root / "survey.toml").write_text(text)
 
@@ -192,6 +197,48 @@ def timing_case(out: Path, km: float) -> dict:
             "t_again": time.perf_counter() - t, "evaluations": s["evaluations"]}
 
 
+def fake_void_case(out: Path, seed: int, km: float) -> dict:
+    """The void test on clean track: clean survey ``seed`` (made as in the matrix) given 2-4
+    fake intervals of 2-8 m at random (drawn like the synth's), diagnosed with the void
+    candidate only. A ``missing`` here is a false call."""
+    import polars as pl
+
+    from pipeline.survey import M_PER_MI
+
+    name = f"SYN-{seed}-clean"
+    root, work = out / "in_fake" / name, out / "work_fake" / name
+    if not (work / "compare.json").exists():
+        src = out / "in" / name  # the matrix's clean survey, made again only if missing
+        if not src.exists():
+            src = synth_survey(out / "in", km=km, seed=seed, validation=True,
+                               load_channels=True)
+        shutil.rmtree(root, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
+        shutil.copytree(src, root)
+        opts = chain.ChainOptions()
+        chain.ingest_step(root, work)
+        chain.align_step(root, work)
+        chain.invert_step(root, work, opts)
+        chain.simulate_prepare_step(root, work, opts)
+        chain.compare_step(root, work, opts)
+    mp = pl.read_parquet(work / "derived" / "residuals.parquet")["milepost"]
+    lo, hi = float(mp.min()) + 100 / M_PER_MI, float(mp.max()) - 100 / M_PER_MI
+    rng = np.random.default_rng(1000 + seed)
+    rows = []
+    for _ in range(int(rng.integers(2, 5))):
+        length = rng.uniform(2.0, 8.0) / M_PER_MI
+        a = rng.uniform(lo, hi)
+        rows.append([round(a, 6), round(a + length, 6)])
+    text = VOID_SECTION.sub("", (root / "survey.toml").read_text())
+    (root / "survey.toml").write_text(text + "\n[trackstiff.void]\nintervals = "
+                                      + json.dumps(rows) + "\n")
+    s = chain.diagnose_step(root, work, chain.ChainOptions(), candidates=("void",))
+    r = s["rows"][0]
+    return {"seed": seed, "n_intervals": len(rows), "verdict": r["verdict"], "spec": r["spec"],
+            "reduction_pct": r.get("reduction_pct"), "ci_low_pct": r.get("ci_low_pct"),
+            "p_value": r.get("p_value")}
+
+
 def limit_memory(gib: float) -> None:
     """Cap this process's data segment: a model run at extreme parameters (tiny stable steps)
     then fails with MemoryError, which the diagnosis reports for that candidate, instead of
@@ -217,6 +264,9 @@ def main() -> None:
     ap.add_argument("--max-gib", type=float, default=12.0, help="memory cap (GiB)")
     ap.add_argument("--reuse", action="store_true",
                     help="keep the surveys and compares already in --out (diagnose again)")
+    ap.add_argument("--fake-voids", type=int, default=0,
+                    help="clean seeds 200.. given fake void intervals (the void test's false "
+                         "calls); 0: skip")
     args = ap.parse_args()
     limit_memory(args.max_gib)
     only = set(args.only.split(",")) if args.only else None
@@ -249,6 +299,16 @@ def main() -> None:
             print(f"{hidden or 'clean'} {params} seed {seed}: missing {r['missing']} "
                   f"({r['t_diag']:.0f} s diagnose)", file=sys.stderr, flush=True)
     print(report(results, timing, args.km))
+    if args.fake_voids:
+        fake = [fake_void_case(out, 200 + k, args.km) for k in range(args.fake_voids)]
+        print("\n## The void test on clean track (fake intervals)\n\n| seed | intervals | "
+              "verdict | fitted | reduction % | CI low % | p |\n|---|---|---|---|---|---|---|")
+        for f in fake:
+            print(f"| {f['seed']} | {f['n_intervals']} | {f['verdict']} | {f['spec']} | "
+                  f"{_fmt(f['reduction_pct'])} | {_fmt(f['ci_low_pct'])} | "
+                  f"{_fmt(f['p_value'], 3)} |")
+        print(f"\n`missing` calls: {sum(f['verdict'] == 'missing' for f in fake)} of "
+              f"{len(fake)}.")
 
 
 if __name__ == "__main__":

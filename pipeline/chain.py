@@ -1205,12 +1205,11 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
     return pl.read_parquet(scratch / "derived" / "residuals.parquet")
 
 
-# The void effect's inversion side for the diagnosis (the catalogue's Void acts on the
-# simulation only so far): inside the survey's void intervals the main run's yr is inverted
-# with the hanging-tie basin (pipeline.stiffness.cubic.BilinearGapLaw, the FD two-wheel solve),
-# so KE(x) there is the supported track's Winkler stiffness the void law expects, and the
-# passes' h there is predicted with the same basin at the pass's load.
-VOID_U_GRID_MPA = np.geomspace(1.0, 400.0, 48)
+# The void effect's inversion side for the diagnosis (the catalogue's Void has the physics,
+# ``Void.basin_table_mm`` and ``supported_u_MPa``; the chain's invert step does not call it
+# yet): inside the survey's void intervals the main run's yr is inverted with the hanging-tie
+# basin, so KE(x) there is the supported track's Winkler stiffness the void law expects, and
+# the passes' h there is predicted with the same basin at the pass's load.
 VOID_REACH_M = 15.0  # a void is judged on the samples within this of its interval (a car length)
 
 
@@ -1227,19 +1226,6 @@ def _inside(milepost: np.ndarray, intervals: list[tuple[float, float]]) -> np.nd
     return m
 
 
-def _void_yr_table(g_mm: float, alpha: float, P_kN: float, EI_Nm2: float, d_m: float,
-                   a_m: float) -> np.ndarray:
-    """yr (mm) of the two-wheel basin on the hanging-tie foundation over ``VOID_U_GRID_MPA``
-    (increasing in u is decreasing in yr)."""
-    from pipeline.stiffness.cubic import BilinearGapLaw, solve_two_wheel
-    from pipeline.stiffness.winkler import two_wheel
-
-    if g_mm <= 0 or alpha >= 1:
-        return two_wheel(VOID_U_GRID_MPA, P_kN, EI_Nm2, d_m, a_m)[0]
-    return solve_two_wheel(VOID_U_GRID_MPA, P_kN, EI_Nm2, d_m, a_m,
-                           BilinearGapLaw(g_mm, alpha))[0]
-
-
 def _void_stiffness(folder: SurveyFolder, scratch: Path, void) -> None:
     """Re-invert the main run inside the void intervals (common gap ``g_mm`` both rails)."""
     from pipeline.stiffness.winkler import two_wheel
@@ -1253,12 +1239,10 @@ def _void_stiffness(folder: SurveyFolder, scratch: Path, void) -> None:
     P = stiff["P_kN"].to_numpy()
     u = stiff["u_MPa"].cast(pl.Float64).fill_null(np.nan).to_numpy().copy()
     P0 = float(np.median(P[inside])) if inside.any() else cfg.nominal_wheel_kN
-    table = _void_yr_table(void["g_mm"], void["alpha"], P0, cfg.rail.EI_Nm2,
-                           cfg.sensor.distance_m, a_m)
+    table = void.basin_table_mm(P0, cfg.rail.EI_Nm2, cfg.sensor.distance_m, a_m)
     sel = inside & np.isfinite(yr) & (yr > 0)
     # yr scales with P at fixed u only for Winkler; inside short intervals P is ~constant
-    u[sel] = np.exp(np.interp(-np.log(yr[sel] * P0 / P[sel]), -np.log(table),
-                              np.log(VOID_U_GRID_MPA)))
+    u[sel] = void.supported_u_MPa(yr[sel] * P0 / P[sel], table)
     KE = stiff["KE_kN_per_mm"].cast(pl.Float64).fill_null(np.nan).to_numpy().copy()
     KE[sel] = two_wheel(u[sel], P[sel], cfg.rail.EI_Nm2, cfg.sensor.distance_m, a_m)[2]
     out = stiff.with_columns(u_MPa=pl.Series(u).fill_nan(None),
@@ -1282,8 +1266,7 @@ def _void_passes(folder: SurveyFolder, scratch: Path, void) -> None:
     pred = res["predicted"].to_numpy().copy()
     for run in folder.passes:
         P_pass = run.nominal_wheel_kN or cfg.nominal_wheel_kN
-        table = _void_yr_table(void["g_mm"], void["alpha"], P_pass, cfg.rail.EI_Nm2,
-                               cfg.sensor.distance_m, a_m)
+        table = void.basin_table_mm(P_pass, cfg.rail.EI_Nm2, cfg.sensor.distance_m, a_m)
         for rail in ("L", "R"):
             m = ((res["source"] == f"passes/{run.run_id}") & (res["rail"] == rail)).to_numpy()
             m &= _inside(res["milepost"].to_numpy(), intervals)
@@ -1292,8 +1275,7 @@ def _void_passes(folder: SurveyFolder, scratch: Path, void) -> None:
             st = stiff.filter(pl.col("rail") == rail)
             u = modulus_at(res["milepost"].to_numpy()[m], st["milepost"].to_numpy(),
                            st["u_MPa"].cast(pl.Float64).fill_null(np.nan).to_numpy())
-            yr = np.exp(np.interp(np.log(np.clip(u, VOID_U_GRID_MPA[0], VOID_U_GRID_MPA[-1])),
-                                  np.log(VOID_U_GRID_MPA), np.log(table)))
+            yr = void.basin_yr_mm(u, table)
             pred[m] = np.where(np.isfinite(u), cfg.sensor.H_mm - yr, pred[m])
     res.with_columns(predicted=pred, residual=pl.col("measured") - pl.Series(pred)
                      ).write_parquet(path)
@@ -1479,7 +1461,9 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
     source, no source gets clearly worse (upper bound below ``-threshold_pct``), the best
     source's reduction is positive in all folds but one, and no fitted parameter sits on its
     far bound. Then look-alike pairs (sensitivity columns correlating above
-    ``DIAGNOSE_CORR``) are marked."""
+    ``DIAGNOSE_CORR``) are marked. ``local``: effect -> (rows it is judged on, their
+    ``diagnose.Placebo`` copies); such a candidate's spread comes from its placebo copies
+    instead of the block bootstrap (``diagnose.local_reductions``, docs/lab.md)."""
     from pipeline.lab import diagnose as dg
     from pipeline.lab.candidates import separating_run
 

@@ -93,3 +93,28 @@ def test_placebo_p_is_calibrated_on_noise_and_finds_a_real_effect():
     assert np.mean(p_null < 0.05) <= 0.103
     p_effect = np.array([p_of(noise[k] + 2.0 * column) for k in range(150, 170)])
     assert np.all(p_effect < 0.005)
+
+
+def test_void_inversion_inverts_the_hanging_tie_basin_and_is_winkler_at_the_baseline():
+    """``Void.supported_u_MPa`` against direct solves: at moduli off its 48-node grid, the
+    hanging-tie basin of a fresh finite-difference solve (gap 2 mm, alpha 0.2, 159 kN) is
+    inverted back to its modulus within 1 % (log-log interpolation between nodes 13 % apart
+    on a smooth curve: 0.14 % measured, the kink where the gap closes falls between nodes);
+    with no gap it is Winkler's closed form inverted (same 1 %; 0.01 % measured)."""
+    from pipeline.effects import make_effects
+    from pipeline.stiffness.cubic import BilinearGapLaw, solve_two_wheel
+    from pipeline.stiffness.winkler import two_wheel
+
+    EI, d_m, a_m, P = 6.4e6, 1.2, 1.73, 159.0
+    u = np.array([9.0, 23.0, 47.0, 88.0])
+    void = make_effects(["void:g_mm=2,alpha=0.2"])[0]
+    yr = solve_two_wheel(u, P, EI, d_m, a_m, BilinearGapLaw(2.0, 0.2))[0]
+    table = void.basin_table_mm(P, EI, d_m, a_m)
+    np.testing.assert_allclose(void.supported_u_MPa(yr, table), u, rtol=0.01)
+    np.testing.assert_allclose(void.basin_yr_mm(u, table), yr, rtol=0.01)
+    # the hanging ties deflect more than sound track at every modulus
+    assert np.all(yr > two_wheel(u, P, EI, d_m, a_m)[0])
+    base = make_effects(["void:g_mm=0"])[0]
+    yw = two_wheel(u, P, EI, d_m, a_m)[0]
+    np.testing.assert_allclose(base.supported_u_MPa(yw, base.basin_table_mm(P, EI, d_m, a_m)),
+                               u, rtol=0.01)

@@ -144,6 +144,38 @@ class Void(Effect):
         return {"contact_law": "void", "g_mm": self["g_mm"], "alpha": self["alpha"],
                 "intervals": self.intervals}
 
+    # The inversion side inside the intervals: the main run's yr there is the hanging-tie
+    # basin's, so the modulus is found through that basin (local-uniform: the whole beam on
+    # the bilinear law, as physics.md section 1 treats every foundation), and KE there is the
+    # sound track's Winkler KE of it, which the simulation's void law expects.
+    U_GRID_MPA = np.geomspace(1.0, 400.0, 48)
+
+    def basin_table_mm(self, P_kN: float, EI_Nm2: float, distance_m: float,
+                       axle_spacing_m: float) -> np.ndarray:
+        """yr (mm, at the sensor ``distance_m`` ahead of axle 1) of the two-wheel basin under
+        wheel loads ``P_kN`` on the hanging-tie foundation of gap ``g_mm``, over
+        ``U_GRID_MPA`` (decreasing; the finite-difference solve of
+        ``pipeline.stiffness.cubic``; Winkler's closed form at the baseline)."""
+        from pipeline.stiffness.cubic import BilinearGapLaw, solve_two_wheel
+        from pipeline.stiffness.winkler import two_wheel
+
+        g, alpha = self["g_mm"], self["alpha"]
+        if g <= 0 or alpha >= 1:
+            return two_wheel(self.U_GRID_MPA, P_kN, EI_Nm2, distance_m, axle_spacing_m)[0]
+        return solve_two_wheel(self.U_GRID_MPA, P_kN, EI_Nm2, distance_m, axle_spacing_m,
+                               BilinearGapLaw(g, alpha))[0]
+
+    def basin_yr_mm(self, u_MPa: np.ndarray, table_mm: np.ndarray) -> np.ndarray:
+        """yr (mm) on the hanging-tie foundation at moduli ``u_MPa`` (log-log through the
+        :meth:`basin_table_mm` ``table_mm``; clipped to its 1-400 MPa range)."""
+        lu = np.log(np.clip(u_MPa, self.U_GRID_MPA[0], self.U_GRID_MPA[-1]))
+        return np.exp(np.interp(lu, np.log(self.U_GRID_MPA), np.log(table_mm)))
+
+    def supported_u_MPa(self, yr_mm: np.ndarray, table_mm: np.ndarray) -> np.ndarray:
+        """The sound track's modulus (MPa) whose hanging-tie basin (``table_mm``, at the
+        run's load) deflects the rail by ``yr_mm`` (> 0): the inversion inside an interval."""
+        return np.exp(np.interp(-np.log(yr_mm), -np.log(table_mm), np.log(self.U_GRID_MPA)))
+
 
 @register
 class TrackDamping(Effect):

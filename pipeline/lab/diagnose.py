@@ -16,7 +16,10 @@ docs/lab.md. In short:
   on that fold's test blocks: every block is test track once;
 * the reduction of the held-out combined RMSE gets a **block-bootstrap** interval (whole
   blocks resampled: :func:`bootstrap_reduction`) and a one-sided p-value against the practical
-  threshold, **Holm**-corrected over the candidates tried (:func:`holm`).
+  threshold, **Holm**-corrected over the candidates tried (:func:`holm`);
+* a **local** candidate (voids: a few short windows, too few blocks to resample) gets that
+  spread from **placebo copies** of its windows shifted along the line instead
+  (:func:`placebo_shifts`, :func:`local_reductions`, :func:`placebo_p`).
 
 Units: mileposts in mi, positions in m, residuals in their channel's unit (mm or kN) or, once
 standardised, in noise-floor units (dimensionless).
