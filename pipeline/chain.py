@@ -462,8 +462,12 @@ def _align_geometry(folder, work, run: _AlignRun, vehicle) -> dict:
         )
     off_m = result.offset_m if result else 0.0
     shift_mi = off_m / M_PER_MI
-    _map_batches(geo_path, work / "aligned" / "geometry.parquet", lambda geo: geo.with_columns(
-        milepost_geometry=pl.col("milepost"), milepost=pl.col("milepost") - shift_mi))
+    ids = {"survey_id": pl.lit(folder.config.survey_id), "line_id": pl.lit(folder.config.line_id)}
+    # written in the published shape: assemble links the file into the warehouse as it is
+    with _new_file(work / "aligned" / "geometry.parquet") as tmp:
+        _map_batches(geo_path, tmp, lambda geo: wh.GEOMETRY_ALIGNED.conform(geo.with_columns(
+            milepost_geometry=pl.col("milepost"), milepost=pl.col("milepost") - shift_mi,
+            **ids)))
     if "features" in folder.files:
         _validated(work, "features").with_columns(
             pl.col("milepost_start") - shift_mi, pl.col("milepost_end") - shift_mi
@@ -677,7 +681,7 @@ def average_bins(sums: list[pl.DataFrame], inv, ids: dict[str, str],
 # ------------------------------------------------------------------------------ simulate
 
 CHUNK_M = 10_000.0  # integrate.CHUNK_M (not imported here: numba would load with the CLI)
-CHUNKS_PER_BATCH = 10  # about 100 km, about a second per task (stack.md: ~7 ms per task)
+CHUNKS_PER_BATCH = 5  # about 50 km, about half a second per task (stack.md: ~7 ms per task)
 
 
 def simulation_setup(folder: SurveyFolder, options: ChainOptions, vehicle=None):
@@ -1027,9 +1031,6 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     tables["tags"] = wh.TAG_FIT.conform(
         pl.read_parquet(work / "aligned" / "tags.parquet").with_columns(**ids)
     )
-    if (work / "aligned" / "geometry.parquet").exists():
-        tables["geometry"] = wh.GEOMETRY_ALIGNED.conform(
-            pl.read_parquet(work / "aligned" / "geometry.parquet").with_columns(**ids))
     if (work / "aligned" / "features.parquet").exists():
         tables["features"] = wh.FEATURES_ALIGNED.conform(
             pl.read_parquet(work / "aligned" / "features.parquet").with_columns(**ids))
@@ -1078,6 +1079,8 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     paths = {name: str(work / "derived" / f"{name}.parquet")
              for name in ("stiffness", "stiffness_10m", "anomalies", "residuals", "diagnosis")
              if (work / "derived" / f"{name}.parquet").exists()}
+    if (work / "aligned" / "geometry.parquet").exists():  # already in the published shape
+        paths["geometry"] = str(work / "aligned" / "geometry.parquet")
     parts = sorted((work / "derived" / "wheel_loads").glob("*.parquet"))
     if parts:  # published as parts: nothing is concatenated or copied
         paths["wheel_loads"] = [str(p) for p in parts]

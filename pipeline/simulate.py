@@ -381,23 +381,27 @@ def plan(params: VehicleParams, track: Track, speed, laws: ForceLaws, chunk_m: f
 
 
 def wheel_load_table(x_m: np.ndarray, Q_N: np.ndarray, speed_v: np.ndarray, params,
-                     layout: Layout, *, case: str, ids: dict) -> pa.Table:
+                     layout: Layout, *, case: str, ids: dict, encoded: bool = False) -> pa.Table:
     """Long WHEEL_LOADS rows (``schemas.warehouse.WHEEL_LOADS.arrow_schema()``) for one
     stretch: axle-1 positions ``x_m`` (m of chainage), loads ``Q_N`` (8, n) in N (already 25 Hz
     low-passed at the integration step, before sampling: docs/vehicle.md), speed (m/s); each
     wheel at its own milepost. Built in Arrow directly: the id columns are one value repeated,
-    made by expanding a one-entry dictionary rather than from Python lists."""
+    made by expanding a one-entry dictionary rather than from Python lists. ``encoded``: keep
+    the string columns dictionary-encoded (``encoded_schema``), as Parquet stores them, rather
+    than spell out 3 M strings per batch."""
     n = x_m.size
     offsets = wheel_offsets_m(params)
     per_wheel = np.repeat(np.arange(8, dtype=np.int32), n)
 
+    def spelt(a: pa.DictionaryArray) -> pa.Array:
+        return a if encoded else a.cast(pa.string())
+
     def same(value: str) -> pa.Array:
-        return pa.DictionaryArray.from_arrays(pa.array(np.zeros(8 * n, dtype=np.int32)),
-                                              pa.array([value])).cast(pa.string())
+        return spelt(pa.DictionaryArray.from_arrays(pa.array(np.zeros(8 * n, dtype=np.int32)),
+                                                    pa.array([value])))
 
     def by_wheel(values) -> pa.Array:
-        return pa.DictionaryArray.from_arrays(pa.array(per_wheel), pa.array(values)).cast(
-            pa.string())
+        return spelt(pa.DictionaryArray.from_arrays(pa.array(per_wheel), pa.array(values)))
 
     cols = {
         "survey_id": same(ids["survey_id"]), "line_id": same(ids["line_id"]),
@@ -409,8 +413,15 @@ def wheel_load_table(x_m: np.ndarray, Q_N: np.ndarray, speed_v: np.ndarray, para
         "speed_mps": pa.array(np.tile(np.asarray(speed_v, dtype=np.float64), 8)),
         "stiffness_case": same(case),
     }
-    schema = wh.WHEEL_LOADS.arrow_schema()
+    schema = encoded_schema() if encoded else wh.WHEEL_LOADS.arrow_schema()
     return pa.table([cols[f.name] for f in schema], schema=schema)
+
+
+def encoded_schema() -> pa.Schema:
+    """WHEEL_LOADS with its string columns dictionary-encoded (int32 indices)."""
+    return pa.schema([pa.field(f.name, pa.dictionary(pa.int32(), pa.string()), f.nullable)
+                      if pa.types.is_string(f.type) else f
+                      for f in wh.WHEEL_LOADS.arrow_schema()])
 
 
 def save_plan(params: VehicleParams, track_path: Path, laws: ForceLaws, chunk_m: float,
@@ -454,15 +465,17 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, ind
     rows = 0
     # One row group per chunk, written as it is made: the long rows of a whole batch (100 km:
     # 3 M rows with their id strings) never sit in memory at once.
-    schema = wh.WHEEL_LOADS.arrow_schema()
-    strings = [f.name for f in schema if pa.types.is_string(f.type)]
-    with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=strings) as writer:
+    # Dictionary columns go to Parquet as dictionary-encoded strings; without the Arrow
+    # schema in the file, every reader (pyarrow, polars, DuckDB) sees plain strings.
+    with pq.ParquetWriter(tmp, encoded_schema(), compression="zstd",
+                          store_schema=False) as writer:
         for c in range(p.n_chunks):
             r = results.pop(c)
             sl = slice(p.i_keep[c], p.i_end[c] + 1)
             x = p.x_m[sl]
             v = np.interp(x, speed[0], speed[1])
-            table = wheel_load_table(x, r.Q_N, v, params, layout, case=case, ids=ids)
+            table = wheel_load_table(x, r.Q_N, v, params, layout, case=case, ids=ids,
+                                     encoded=True)
             writer.write_table(table)
             rows += table.num_rows
     tmp.replace(out_path)  # a part exists only when whole (the flow's cache trusts it)
