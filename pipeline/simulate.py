@@ -467,8 +467,13 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, ind
     # 3 M rows with their id strings) never sit in memory at once.
     # Dictionary columns go to Parquet as dictionary-encoded strings; without the Arrow
     # schema in the file, every reader (pyarrow, polars, DuckDB) sees plain strings.
-    with pq.ParquetWriter(tmp, encoded_schema(), compression="zstd",
-                          store_schema=False) as writer:
+    # Floats byte-stream-split (as the measurement tables, docs/ingest.md): smaller, faster.
+    schema = encoded_schema()
+    floats = [f.name for f in schema if pa.types.is_floating(f.type)]
+    strings = [f.name for f in schema if not pa.types.is_floating(f.type)]
+    with pq.ParquetWriter(tmp, schema, compression="zstd", store_schema=False,
+                          use_dictionary=strings,
+                          column_encoding=dict.fromkeys(floats, "BYTE_STREAM_SPLIT")) as writer:
         for c in range(p.n_chunks):
             r = results.pop(c)
             sl = slice(p.i_keep[c], p.i_end[c] + 1)

@@ -334,15 +334,18 @@ def _rk4_plain(y, x, h, n, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _run_one(y0, xb, h, nsteps, nsub, spo, veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl,
-             F, C, beta, wedge, wtol, nref, lp, Qout, Sout, store):  # fmt: skip
-    """One chunk: RK4 steps of ``h`` from ``y0`` at ``xb``; returns the number of steps refined.
+def _run_one(y0, xb, h, nsteps, nsub, tstep, dx_out, veh, off, T, x0, idx, vconst, vx0, vidx,
+             vtab, ctl, F, C, beta, wedge, wtol, nref, lp, Qout, Sout, store, used):  # fmt: skip
+    """One chunk from ``y0`` at ``xb``; returns the number of steps refined, and the number of
+    steps taken in ``used[0]``.
 
-    Raw (``lp`` empty): loads (and states when ``store``) every ``nsub`` steps. Filtered
-    (``lp`` from ``lowpass_coefficients``): the wheel loads of every step are kept and
-    low-passed (``_filtfilt``), then read every ``spo`` steps (a real number: output sample
-    ``j`` lies at step ``j * spo``) by cubic interpolation of the filtered series, so the step
-    need not divide the output spacing.
+    Raw (``lp`` empty), or ``tstep`` 0: RK4 steps of ``h`` (m), loads (and states when
+    ``store``) every ``nsub`` steps. Filtered off the grid (``lp`` from
+    ``lowpass_coefficients``, ``tstep`` > 0): steps of ``tstep`` seconds (``h = v tstep`` at
+    each step's start: uniform in time, so the filter's coefficients stay put however the
+    speed varies), at most ``nsteps``, until the outputs every ``dx_out`` m are covered; the
+    loads of every step are low-passed (``_filtfilt``) and read at the outputs by cubic
+    interpolation between steps.
 
     Each step is checked before it is accepted: its last stage ``k4`` against the derivative at
     the new state ``k5`` (which is the next step's first stage, so the check is free) gives
@@ -368,9 +371,15 @@ def _run_one(y0, xb, h, nsteps, nsub, spo, veh, off, T, x0, idx, vconst, vx0, vi
     wi = np.zeros((2, N_INP, 8))
     refined = 0
     filt = lp.size > 0
+    timed = filt and tstep > 0.0
     pad = min(LP_PAD, nsteps) if filt else 0
     Rq = np.empty((nsteps + 1 + 2 * pad if filt else 1, 8))  # every step's loads, padded
     dts = np.empty(nsteps + 1 if filt else 1)  # time of each step (s)
+    xs = np.empty(nsteps + 1 if timed else 1)  # position of each step (m)
+    x_need = xb + (Qout.shape[1] - 1) * dx_out  # the last output
+    x = xb
+    if timed:
+        xs[0] = xb
     v1 = _speed(xb, vconst, vx0, vidx, vtab)
     _inputs(xb, v1, veh, off, T, x0, idx, ctl, F, C, beta, i1)
     m1 = _deriv(y, 1.0 / v1, veh, F, C, wedge, i1, k1, Qk, Fp)
@@ -379,8 +388,12 @@ def _run_one(y0, xb, h, nsteps, nsub, spo, veh, off, T, x0, idx, vconst, vx0, vi
         Rq[pad] = Qk
     if store:
         Sout[:, 0] = y
+    taken = nsteps
     for s in range(nsteps):
-        x = xb + s * h
+        if timed:
+            h = v1 * tstep  # v1: the speed here (the previous step's end)
+        else:
+            x = xb + s * h
         vm = _speed(x + 0.5 * h, vconst, vx0, vidx, vtab)
         v1 = _speed(x + h, vconst, vx0, vidx, vtab)
         _inputs(x + 0.5 * h, vm, veh, off, T, x0, idx, ctl, F, C, beta, im)
@@ -414,24 +427,34 @@ def _run_one(y0, xb, h, nsteps, nsub, spo, veh, off, T, x0, idx, vconst, vx0, vi
         m1 = m5
         if filt:
             Rq[pad + s + 1] = Qk
-            dts[s] = h / vm
+            dts[s] = tstep if timed else h / vm  # timed: one interval, fixed coefficients
+        if timed:
+            x += h
+            xs[s + 1] = x
+            if x - 2.0 * h > x_need:  # two steps past the last output: the reading's stencil
+                taken = s + 1
+                break
         if nsub > 0 and (s + 1) % nsub == 0:  # nsub 0: filtered, read off the grid (below)
             j = (s + 1) // nsub
             if not filt:
                 Qout[:, j] = Qk
             if store:
                 Sout[:, j] = y
-    if filt and nsteps > 0:
-        _filtfilt(lp, Rq, pad, dts, spo, Qout)
+    used[0] = taken
+    if filt and taken > 0:
+        _filtfilt(lp, Rq[: taken + 1 + 2 * pad], pad, dts, xs[: taken + 1] if timed else xs,
+                  nsub, dx_out, Qout)
     return refined
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _filtfilt(lp, X, p, dts, spo, Qout):
+def _filtfilt(lp, X, p, dts, xs, nsub, dx, Qout):
     """``scipy.signal.sosfiltfilt`` of the loads in ``X[p:-p]`` (N, 8), in place, with the
-    kernel's filter ``lp``, read at steps ``j * spo`` into ``Qout[:, j]`` (8, .), by 4-point
-    cubic (Lagrange) interpolation between steps: the filtered loads carry nothing above about
-    50 Hz, so at 500 Hz and more per step the reading errs by < 0.1 N. Odd extension into
+    kernel's filter ``lp``, read into ``Qout[:, j]`` (8, .): every ``nsub``-th step when
+    ``nsub`` > 0, else at ``xs[0] + j dx`` (``dx`` the output spacing (m), ``xs`` (N,) the steps'
+    positions) by 4-point cubic (Lagrange) interpolation between steps, taken as locally
+    uniform (their lengths change by ~1e-5 a step): the filtered loads carry nothing above
+    about 50 Hz, so at 500 Hz and more per step the reading errs by < 0.1 N. Odd extension into
     the ``p`` (``LP_PAD``) rows at both ends, forward pass from rest at the first padded value,
     backward pass from rest at the last. Sample ``i`` to ``i+1`` takes ``dts[i]`` s (the
     padding repeats the end intervals): at a constant interval this is sosfiltfilt to
@@ -454,14 +477,17 @@ def _filtfilt(lp, X, p, dts, spo, Qout):
     _lp_sections(lp, dt[E - 2], c)
     _lp_rest(c, X, E - 1, z)
     _lp_pass(lp, X, dt, E - 2, -1, -1, c, z)  # backward, from rest at the last forward output
-    for j in range(Qout.shape[1]):
-        u = j * spo
-        i = int(u)
-        t = u - i
-        if t < 1e-9 or i + 2 > N - 1 + p:  # on a step (integer spo) or at the padded end
+    if nsub > 0:
+        for i in range(0, N, nsub):
             for w in range(8):
-                Qout[w, j] = X[p + min(i, N - 1), w]
-            continue
+                Qout[w, i // nsub] = X[p + i, w]
+        return
+    i = 0
+    for j in range(Qout.shape[1]):
+        xj = xs[0] + j * dx
+        while i < N - 2 and xs[i + 1] <= xj:
+            i += 1
+        t = (xj - xs[i]) / (xs[i + 1] - xs[i])
         # Lagrange weights at t for nodes -1, 0, 1, 2
         c0 = -t * (t - 1.0) * (t - 2.0) / 6.0
         c1 = (t + 1.0) * (t - 1.0) * (t - 2.0) / 2.0
@@ -529,16 +555,17 @@ def _lp_rest(c, X, e, z):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def run_chunks(y0, x_begin, h, nsteps, nsub, spo, nout, veh, off, T, x0, idx, vconst, vx0, vidx,
-               vtab, ctl, F, C, beta, wedge, wtol, nref, lp, store):  # fmt: skip
+def run_chunks(y0, x_begin, h, nsteps, nsub, tstep, dx_out, nout, veh, off, T, x0, idx, vconst,
+               vx0, vidx, vtab, ctl, F, C, beta, wedge, wtol, nref, lp, store):  # fmt: skip
     """Integrate a batch of B chunks; chunk b starts at ``x_begin[b]`` from state ``y0[b]`` (38,)
-    and takes ``nsteps[b]`` RK4 steps of ``h[b]`` m, giving ``nout[b]`` output samples: every
-    ``nsub[b]``-th step raw, or, when ``lp`` is not empty, the loads low-passed at every step
-    and read every ``spo[b]`` (real) steps (see ``_run_one``).
+    and gives ``nout[b]`` output samples ``dx_out`` m apart: ``nsteps[b]`` RK4 steps of
+    ``h[b]`` m, every ``nsub[b]``-th step an output; or, when ``lp`` is not empty and
+    ``tstep[b]`` > 0, steps of ``tstep[b]`` s (at most ``nsteps[b]``), the loads low-passed at
+    every step and read between steps at the outputs (see ``_run_one``).
 
     The other arguments are ``Kernel.args()``. Returns wheel loads Q (B, 8, n_max) in N,
     states (B, 38, n_max) when ``store`` (else (B, 38, 1)), entries past a chunk's own length
-    NaN, and per chunk the number of steps refined for a change of contact (B,).
+    NaN, and per chunk the number of steps refined (B,) and the number taken (B,).
     """
     B = y0.shape[0]
     n_max = 0
@@ -547,11 +574,13 @@ def run_chunks(y0, x_begin, h, nsteps, nsub, spo, nout, veh, off, T, x0, idx, vc
     Q = np.full((B, 8, n_max), np.nan)
     S = np.full((B, N_Y, n_max if store else 1), np.nan)
     refined = np.zeros(B, dtype=np.int64)
+    used = np.zeros(B, dtype=np.int64)
     for b in range(B):
-        refined[b] = _run_one(y0[b], x_begin[b], h[b], nsteps[b], nsub[b], spo[b], veh, off, T,
-                              x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, beta, wedge, wtol,
-                              nref, lp, Q[b, :, : nout[b]], S[b], store)  # fmt: skip
-    return Q, S, refined
+        refined[b] = _run_one(y0[b], x_begin[b], h[b], nsteps[b], nsub[b], tstep[b], dx_out,
+                              veh, off, T, x0, idx, vconst, vx0, vidx, vtab, ctl, F, C, beta,
+                              wedge, wtol, nref, lp, Q[b, :, : nout[b]], S[b], store,
+                              used[b:b + 1])  # fmt: skip
+    return Q, S, refined, used
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
@@ -710,10 +739,10 @@ class ChunkPlan:
     """How a survey is cut: output grid ``x_m`` and, per chunk c, the output indices it starts
     at (``i_begin``, static start), keeps from (``i_keep``) to (``i_end``, inclusive) and stops
     at (``i_stop`` >= ``i_end``: a tail for the low-pass), its step ``h_m`` (m), ``nsteps``
-    steps in all, and either ``nsub`` (> 0) whole steps per output sample or, for a filtered
-    plan read off the step grid, ``nsub`` 0 and ``steps_per_output`` (real) steps per output
-    sample; ``lowpass_hz``: wheel loads low-passed at the step resolution before they are
-    sampled on ``x_m`` (None: raw)."""
+    steps in all, and ``nsub`` (> 0) whole steps per output sample; or, for a filtered plan
+    read off the step grid, ``nsub`` 0 and steps of ``dt_s`` in time (``h_m`` then the step at
+    the chunk's lowest speed, ``nsteps`` the most it can take); ``lowpass_hz``: wheel loads
+    low-passed at the step resolution before they are sampled on ``x_m`` (None: raw)."""
 
     x_m: np.ndarray
     i_begin: np.ndarray
@@ -728,13 +757,20 @@ class ChunkPlan:
     lowpass_hz: float | None = None
     KE_hi_N_per_m: float | None = None  # stiffest contact of the whole track (error weights)
     nsteps: np.ndarray | None = None  # None: (i_stop - i_begin) * nsub
-    steps_per_output: np.ndarray | None = None  # None: nsub
 
     def __post_init__(self) -> None:
         if self.nsteps is None:
             object.__setattr__(self, "nsteps", (self.i_stop - self.i_begin) * self.nsub)
-        if self.steps_per_output is None:
-            object.__setattr__(self, "steps_per_output", self.nsub.astype(np.float64))
+
+    @property
+    def timed(self) -> np.ndarray:
+        """Per chunk: steps uniform in time (filtered, read off the grid)."""
+        return self.nsub == 0
+
+    @property
+    def km_integrated(self) -> float:
+        """Track integrated over all chunks, overlaps and tails included (km)."""
+        return float((self.x_m[self.i_stop] - self.x_m[self.i_begin]).sum() / 1000.0)
 
     @property
     def n_chunks(self) -> int:
@@ -750,7 +786,7 @@ class ChunkPlan:
         return replace(self, x_m=np.array(self.x_m[lo:hi]), i_begin=self.i_begin[sel] - lo,
                        i_keep=self.i_keep[sel] - lo, i_end=self.i_end[sel] - lo,
                        i_stop=self.i_stop[sel] - lo, h_m=self.h_m[sel], nsub=self.nsub[sel],
-                       nsteps=self.nsteps[sel], steps_per_output=self.steps_per_output[sel])
+                       nsteps=self.nsteps[sel])
 
     @property
     def n_out(self) -> np.ndarray:
@@ -820,12 +856,11 @@ def plan_chunks(
     v_lo = np.array([speed_range(speed_mps, x[i_begin[c]], x[i_stop[c]])[0]
                      for c in range(i_keep.size)])  # a handful of chunks
     if lowpass_hz is not None and not on_grid:
-        h = v_lo * dt
-        spo = output_dx_m / h
-        # two steps beyond the last output: the 4-point reading's stencil
-        nsteps = np.ceil((i_stop - i_begin) * spo - 1e-9).astype(np.int64) + 2
+        h = v_lo * dt  # the shortest step in metres; the most steps the chunk can take, with
+        # three beyond the last output (the 4-point reading's stencil)
+        nsteps = np.ceil((i_stop - i_begin) * output_dx_m / h - 1e-9).astype(np.int64) + 3
         return ChunkPlan(x, i_begin, i_keep, i_end, i_stop, h, np.zeros(i_keep.size, np.int64),
-                         dt, float(overlap_m), step_tol_N, lowpass_hz, KE_hi, nsteps, spo)
+                         dt, float(overlap_m), step_tol_N, lowpass_hz, KE_hi, nsteps)
     nsub = np.maximum(1, np.ceil(output_dx_m / (v_lo * dt) - 1e-9)).astype(np.int64)
     return ChunkPlan(
         x, i_begin, i_keep, i_end, i_stop, output_dx_m / nsub, nsub, dt, float(overlap_m),
@@ -841,6 +876,7 @@ class ChunkResult:
     Q_N: np.ndarray
     states: np.ndarray | None
     refined_steps: int
+    steps: int = 0  # steps taken
 
 
 def run_batch(
@@ -868,13 +904,14 @@ def run_batch(
     y0 = np.stack([k.model.static_state(float(xi))[:N_Y] for xi in xb])
     KE_hi = plan.KE_hi_N_per_m or max_tangent_stiffness(track, laws, params)
     wtol = error_weights(params, KE_hi) / plan.step_tol_N  # one tolerance over the whole plan
-    Q, S, refined = run_chunks(
+    Q, S, refined, used = run_chunks(
         y0,
         xb,
         plan.h_m[sel],
         plan.nsteps[sel],
         plan.nsub[sel],
-        plan.steps_per_output[sel],
+        np.where(plan.timed[sel], plan.dt_s, 0.0),
+        float(x[1] - x[0]) if x.size > 1 else 1.0,
         plan.n_out[sel],
         *k.args(),
         wtol,
@@ -886,7 +923,7 @@ def run_batch(
     for j, c in enumerate(sel):
         a, b = plan.i_keep[c] - plan.i_begin[c], plan.i_end[c] - plan.i_begin[c] + 1
         out[int(c)] = ChunkResult(Q[j][:, a:b], S[j][:, a:b] if store_states else None,
-                                  int(refined[j]))  # fmt: skip
+                                  int(refined[j]), int(used[j]))  # fmt: skip
     return out
 
 
@@ -969,11 +1006,12 @@ def simulate(
     out = stitch(plan, results, speed_mps, params, track)
     out["info"] = {
         "chunks": plan.n_chunks,
-        "steps": int(plan.nsteps.sum()),
+        "steps": int(sum(r.steps for r in results.values())),
         "dt_s": plan.dt_s,
-        "step_s": float((plan.h_m / speed_range(speed_mps, x_start_m, x_end_m)[0]).max()),
+        "step_s": plan.dt_s if plan.timed.all() else
+        float((plan.h_m / speed_range(speed_mps, x_start_m, x_end_m)[0]).max()),
         "overlap_m": plan.overlap_m,
-        "km_integrated": float((plan.nsteps * plan.h_m).sum() / 1000.0),
+        "km_integrated": plan.km_integrated,
         "refined_steps": int(sum(r.refined_steps for r in results.values())),
     }
     return out
