@@ -17,7 +17,7 @@ import hashlib
 import json
 import os
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -499,6 +499,11 @@ class InversionContext:
     axle_spacing_m: float
     has_geometry: bool
     profiles: dict | None = None
+    EI_Nm2: float = 0.0  # rail bending stiffness (N m^2)
+    nominal_wheel_kN: float = 0.0  # the run's nominal wheel load (kN)
+    trackstiff: dict = field(default_factory=dict)  # survey.toml's [trackstiff] tables
+    config_file: str = "survey.toml"
+    cache: dict = field(default_factory=dict)  # what hooks compute once per run (tables)
 
     @property
     def s_axle_m(self) -> np.ndarray:
@@ -560,6 +565,7 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     counts: dict[str, int] = {}
     sums: list[pl.DataFrame] = []
     profiles: dict = {}
+    cache: dict = {}
     n_rows = source.metadata.num_rows
     # the previous slice is compressed and written in a helper thread while this one inverts
     with (_new_file(out_path) as out_tmp,
@@ -573,7 +579,9 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
                     ctx = InversionContext(d, folder.rel(folder.files["deflection"]), work,
                                            cfg.sign, cfg.sensor.distance_m,
                                            vehicle.axle_spacing_m, "geometry" in folder.files,
-                                           profiles)
+                                           profiles, cfg.rail.EI_Nm2, cfg.nominal_wheel_kN,
+                                           cfg.trackstiff,
+                                           str(folder.rel(folder.root / "survey.toml")), cache)
                     rows = wh.STIFFNESS.conform(_invert_rail(d, rail, cfg, inv, effects, ctx)
                                                 .with_columns(**{k: pl.lit(v)
                                                                  for k, v in ids.items()}))
@@ -620,13 +628,16 @@ def _invert_rail(d: pl.DataFrame, rail: str, cfg, inv, effects, ctx) -> pl.DataF
         yr = effect.adjust_yr_mm(ctx, rail, yr)
         P = effect.wheel_load_kN(ctx, rail, P)
     res = inv.predict(yr, P)
+    u, KE = res.u_MPa, res.KE_kN_per_mm
+    for effect in effects:  # effects that change the basin itself (void)
+        u, KE = effect.adjust_inversion(ctx, rail, yr, P, u, KE)
     code = np.where((res.quality == QUALITY_NAMES.index("ok")) & ~d["inside_tags"].to_numpy(),
                     len(QUALITY_NAMES), res.quality)  # ok but extrapolated: outside_tags
     return d.select(
         "sample", "milepost", "chainage_m", "t_s", speed_mps="speed_true_mps",
         h_mm=f"h_{side}_mm",
     ).with_columns(
-        rail=pl.lit(rail), yr_mm=yr, P_kN=P, u_MPa=res.u_MPa, KE_kN_per_mm=res.KE_kN_per_mm,
+        rail=pl.lit(rail), yr_mm=yr, P_kN=P, u_MPa=u, KE_kN_per_mm=KE,
         quality=pl.Series([*QUALITY_NAMES, "outside_tags"]).gather(code),
     ).with_columns(pl.col("yr_mm", "u_MPa", "KE_kN_per_mm").fill_nan(None))
 
@@ -1138,7 +1149,7 @@ DIAGNOSE_TOUCH = 0.05  # a sample whose prediction the fit moves by more (noise-
 DIAGNOSE_GN_STEPS = 2  # Gauss-Newton refits (each one evaluation) after the probes
 DIAGNOSE_REFINE = 1  # a screen passer's further iterations (fresh sensitivities) to confirm it
 DIAGNOSE_TRUST = 8.0  # a Gauss-Newton step moves each parameter at most this many probe steps
-_INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params")
+_INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params", "adjust_inversion")
 
 
 def _link_tree(src: Path, dst: Path) -> None:
@@ -1197,8 +1208,6 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
             _link_tree(work / name, scratch / name)
     else:
         invert_step(survey_dir, scratch, opts)
-    if void is not None:  # the hanging-tie inversion inside the intervals (see _void_*)
-        _void_stiffness(folder, scratch, void)
     if folder.validation:
         simulate_prepare_step(survey_dir, scratch, opts)
     compare_step(survey_dir, scratch, opts)
@@ -1208,11 +1217,11 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
     return pl.read_parquet(scratch / "derived" / "residuals.parquet")
 
 
-# The void effect's inversion side for the diagnosis (the catalogue's Void has the physics,
-# ``Void.basin_table_mm`` and ``supported_u_MPa``; the chain's invert step does not call it
-# yet): inside the survey's void intervals the main run's yr is inverted with the hanging-tie
-# basin, so KE(x) there is the supported track's Winkler stiffness the void law expects, and
-# the passes' h there is predicted with the same basin at the pass's load.
+# The void effect in the diagnosis: its inversion side is the invert step's (the catalogue's
+# ``Void.adjust_inversion``: inside the survey's void intervals the main run's yr is inverted
+# with the hanging-tie basin, so KE(x) there is the supported track's Winkler stiffness the
+# void law expects); here the passes' h there is predicted with the same basin at the pass's
+# load (``_void_passes``; ``trackstiff compare`` does not do this yet).
 VOID_REACH_M = 15.0  # a void is judged on the samples within this of its interval (a car length)
 
 
@@ -1227,31 +1236,6 @@ def _inside(milepost: np.ndarray, intervals: list[tuple[float, float]]) -> np.nd
     for lo, hi in intervals:
         m |= (milepost >= lo) & (milepost <= hi)
     return m
-
-
-def _void_stiffness(folder: SurveyFolder, scratch: Path, void) -> None:
-    """Re-invert the main run inside the void intervals (common gap ``g_mm`` both rails)."""
-    from pipeline.stiffness.winkler import two_wheel
-
-    cfg = folder.config
-    a_m = read_vehicle_toml(folder.vehicle_toml).axle_spacing_m
-    path = scratch / "derived" / "stiffness.parquet"
-    stiff = pl.read_parquet(path)
-    inside = _inside(stiff["milepost"].to_numpy(), _void_intervals(folder, void))
-    yr = stiff["yr_mm"].cast(pl.Float64).fill_null(np.nan).to_numpy()
-    P = stiff["P_kN"].to_numpy()
-    u = stiff["u_MPa"].cast(pl.Float64).fill_null(np.nan).to_numpy().copy()
-    P0 = float(np.median(P[inside])) if inside.any() else cfg.nominal_wheel_kN
-    table = void.basin_table_mm(P0, cfg.rail.EI_Nm2, cfg.sensor.distance_m, a_m)
-    sel = inside & np.isfinite(yr) & (yr > 0)
-    # yr scales with P at fixed u only for Winkler; inside short intervals P is ~constant
-    u[sel] = void.supported_u_MPa(yr[sel] * P0 / P[sel], table)
-    KE = stiff["KE_kN_per_mm"].cast(pl.Float64).fill_null(np.nan).to_numpy().copy()
-    KE[sel] = two_wheel(u[sel], P[sel], cfg.rail.EI_Nm2, cfg.sensor.distance_m, a_m)[2]
-    out = stiff.with_columns(u_MPa=pl.Series(u).fill_nan(None),
-                             KE_kN_per_mm=pl.Series(KE).fill_nan(None))
-    path.unlink()  # a hard link to the base's file: replace it, never write through it
-    out.write_parquet(path)
 
 
 def _void_passes(folder: SurveyFolder, scratch: Path, void) -> None:

@@ -16,6 +16,7 @@ import pytest
 from pipeline import align
 from pipeline.chain import SurveyChain
 from pipeline.simulate import load_track
+from pipeline.survey import open_survey
 from pipeline.vehicle.integrate import lowpass_25hz, simulate
 from pipeline.vehicle.model import WHEEL_NAMES
 from pipeline.vehicle.params import read_vehicle_toml
@@ -80,9 +81,40 @@ def test_void_effect_changes_wheel_loads_only_at_its_interval(tmp_path):
     diff = (both["q1"] - both["q0"]).abs()
     near = ((both["milepost"] - mid).abs() * 1609.344 < 30.0).to_numpy()
     far = ((both["milepost"] - mid).abs() * 1609.344 > 300.0).to_numpy()
-    assert diff.to_numpy()[near].max() > 2.0  # kN: a 2 mm gap over 5 m is felt
+    assert diff.to_numpy()[near].max() > 1.0  # kN: a 2 mm gap over 5 m is felt (1.7 kN)
     assert diff.to_numpy()[far].max() < 0.05  # and nothing changes 300 m away
     assert base["survey_id"]
+    # and in the inversion: inside the interval the deflection is the hanging-tie basin's, so
+    # the supported track is stiffer than the plain inversion says (else the simulation's
+    # void law would count the softness twice); outside, the same rows exactly
+    from pipeline.effects.catalogue import Void
+    from pipeline.stiffness.winkler import two_wheel
+
+    cols = ["rail", "sample", "milepost", "yr_mm", "P_kN", "u_MPa", "KE_kN_per_mm"]
+    s0 = pl.read_parquet(tmp_path / "a" / "derived" / "stiffness.parquet", columns=cols)
+    s1 = pl.read_parquet(tmp_path / "b" / "derived" / "stiffness.parquet", columns=cols)
+    j = s0.join(s1, on=["rail", "sample"], suffix="_v").drop_nulls("u_MPa")
+    inside = ((j["milepost"] >= lo) & (j["milepost"] <= hi)).to_numpy()
+    assert inside.sum() > 20
+    np.testing.assert_array_equal(j["u_MPa"].to_numpy()[~inside], j["u_MPa_v"].to_numpy()[~inside])
+    u0, u1 = j["u_MPa"].to_numpy()[inside], j["u_MPa_v"].to_numpy()[inside]
+    assert np.all(u1 > 1.2 * u0)  # a 2 mm gap at alpha 0.2 carries much of the deflection
+    cfg = open_survey(folder).config
+    a_m = read_vehicle_toml(open_survey(folder).vehicle_toml).axle_spacing_m
+    table = Void(g_mm=2.0).basin_table_mm(cfg.nominal_wheel_kN, cfg.rail.EI_Nm2,
+                                          cfg.sensor.distance_m, a_m)
+    yr = j["yr_mm"].to_numpy()[inside]
+    # the basin of the found modulus gives back the measured yr (to the table's log-log
+    # interpolation, 48 moduli over 1-400 MPa: < 0.5 %) ...
+    ok = yr > table[-1]
+    assert ok.sum() > 10
+    np.testing.assert_allclose(Void().basin_yr_mm(u1[ok], table), yr[ok], rtol=5e-3)
+    # ... except where the rail deflects less than a 2 mm gap allows even on the stiffest
+    # modulus of the table (this survey has no void): read as that modulus, 400 MPa
+    np.testing.assert_allclose(u1[~ok], Void.U_GRID_MPA[-1])
+    KE = two_wheel(u1, j["P_kN"].to_numpy()[inside], cfg.rail.EI_Nm2, cfg.sensor.distance_m,
+                   a_m)[2]
+    np.testing.assert_allclose(j["KE_kN_per_mm_v"].to_numpy()[inside], KE, rtol=1e-9)
 
 
 def _stiffness_and_geometry(tmp_path):

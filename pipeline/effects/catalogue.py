@@ -144,8 +144,9 @@ class Void(Effect):
         return {"contact_law": "void", "g_mm": self["g_mm"], "alpha": self["alpha"],
                 "intervals": self.intervals}
 
-    # The inversion side inside the intervals: the main run's yr there is the hanging-tie
-    # basin's, so the modulus is found through that basin (local-uniform: the whole beam on
+    # The inversion side inside the intervals (adjust_inversion, called by the chain's invert
+    # step): the main run's yr there is the hanging-tie basin's, so the modulus is found
+    # through that basin (local-uniform: the whole beam on
     # the bilinear law, as physics.md section 1 treats every foundation), and KE there is the
     # sound track's Winkler KE of it, which the simulation's void law expects.
     U_GRID_MPA = np.geomspace(1.0, 400.0, 48)
@@ -170,6 +171,35 @@ class Void(Effect):
         :meth:`basin_table_mm` ``table_mm``; clipped to its 1-400 MPa range)."""
         lu = np.log(np.clip(u_MPa, self.U_GRID_MPA[0], self.U_GRID_MPA[-1]))
         return np.exp(np.interp(lu, np.log(self.U_GRID_MPA), np.log(table_mm)))
+
+    def adjust_inversion(self, ctx: Any, rail: str, yr_mm: np.ndarray, P_kN: np.ndarray,
+                         u_MPa: np.ndarray, KE_kN_per_mm: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Inside the intervals (the samples' ``milepost`` in ``ctx.deflection``), the modulus
+        of the sound track whose hanging-tie basin gives the measured ``yr_mm`` at the run's
+        nominal load (scaled by ``P0/P`` where the load differs), and KE its Winkler KE at
+        ``P_kN``: what the simulation's void law expects. Tables are cached in ``ctx.cache``
+        per gap. Elsewhere, and at the baseline, unchanged."""
+        from pipeline.stiffness.winkler import two_wheel
+
+        intervals = self.intervals or self.intervals_from(ctx.trackstiff, ctx.config_file)
+        if not intervals or self["alpha"] >= 1.0:
+            return u_MPa, KE_kN_per_mm
+        mp = ctx.deflection["milepost"].to_numpy()
+        u, KE = np.array(u_MPa, dtype=float), np.array(KE_kN_per_mm, dtype=float)
+        P0 = ctx.nominal_wheel_kN
+        geometry = (ctx.EI_Nm2, ctx.distance_m, ctx.axle_spacing_m)
+        for mp0, mp1, g_left, g_right in intervals:
+            g = g_left if rail == "L" else g_right
+            sel = (mp >= mp0) & (mp <= mp1) & np.isfinite(yr_mm) & (yr_mm > 0)
+            if g <= 0 or not sel.any():
+                continue
+            key = ("void", g, self["alpha"], P0, *geometry)
+            if key not in ctx.cache:
+                ctx.cache[key] = Void(g_mm=g, alpha=self["alpha"]).basin_table_mm(P0, *geometry)
+            u[sel] = self.supported_u_MPa(yr_mm[sel] * P0 / P_kN[sel], ctx.cache[key])
+            KE[sel] = two_wheel(u[sel], P_kN[sel], *geometry)[2]
+        return u, KE
 
     def supported_u_MPa(self, yr_mm: np.ndarray, table_mm: np.ndarray) -> np.ndarray:
         """The sound track's modulus (MPa) whose hanging-tie basin (``table_mm``, at the

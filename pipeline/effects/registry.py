@@ -86,6 +86,12 @@ class Effect:
     def wheel_load_kN(self, ctx: Any, rail: str, P_kN: Any) -> Any:
         return P_kN
 
+    def adjust_inversion(self, ctx: Any, rail: str, yr_mm: Any, P_kN: Any, u_MPa: Any,
+                         KE_kN_per_mm: Any) -> tuple[Any, Any]:
+        """``(u_MPa, KE_kN_per_mm)`` after the inversion's lookup, for effects that change
+        the basin itself (void); baseline: unchanged."""
+        return u_MPa, KE_kN_per_mm
+
     def inversion_params(self) -> dict[str, Any]:
         return {}
 
