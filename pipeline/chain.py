@@ -835,10 +835,11 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
     milepost = (s_axle[keep] + sign * cfg.sensor.distance_m) / M_PER_MI
     forward = forward_yr(inv_model["inversion"], cfg.rail.EI_Nm2, cfg.sensor.distance_m,
                          vehicle.axle_spacing_m, inv_model.get("y_c_mm") or 5.0)
+    P0 = run.nominal_wheel_kN or cfg.nominal_wheel_kN
     ctx = InversionContext(d, folder.rel(run.files["deflection"]), work, sign,
                            cfg.sensor.distance_m, vehicle.axle_spacing_m,
-                           "geometry" in folder.files, {})
-    P0 = run.nominal_wheel_kN or cfg.nominal_wheel_kN
+                           "geometry" in folder.files, {}, cfg.rail.EI_Nm2, P0, cfg.trackstiff,
+                           str(folder.rel(folder.root / "survey.toml")))
     out = []
     for rail in ("L", "R"):
         side = "left" if rail == "L" else "right"
@@ -853,8 +854,11 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
             except SurveyError:
                 pass  # no load channel in this pass: its nominal load stands
         h = d[f"h_{side}_mm"].cast(pl.Float64).fill_null(np.nan).to_numpy()
+        yr = cfg.sensor.H_mm - predict_pass_h(u, P, cfg.sensor.H_mm, forward)
+        for effect in effects:  # effects that change the basin (void)
+            yr = effect.pass_yr_mm(ctx, rail, milepost, u, P, yr)
         out.append(Channel(prefix, f"h_{side}", "mm", rail, milepost, h,
-                           predict_pass_h(u, P, cfg.sensor.H_mm, forward, term)))
+                           cfg.sensor.H_mm - yr - term))
     return out
 
 
@@ -1211,8 +1215,6 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
     if folder.validation:
         simulate_prepare_step(survey_dir, scratch, opts)
     compare_step(survey_dir, scratch, opts)
-    if void is not None:
-        _void_passes(folder, scratch, void)
     _write_json(done, {"options": opts.as_dict()})
     return pl.read_parquet(scratch / "derived" / "residuals.parquet")
 
@@ -1220,8 +1222,8 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
 # The void effect in the diagnosis: its inversion side is the invert step's (the catalogue's
 # ``Void.adjust_inversion``: inside the survey's void intervals the main run's yr is inverted
 # with the hanging-tie basin, so KE(x) there is the supported track's Winkler stiffness the
-# void law expects); here the passes' h there is predicted with the same basin at the pass's
-# load (``_void_passes``; ``trackstiff compare`` does not do this yet).
+# void law expects); the compare step predicts the passes' h there with the same basin at
+# the pass's load (``Void.pass_yr_mm``).
 VOID_REACH_M = 15.0  # a void is judged on the samples within this of its interval (a car length)
 
 
@@ -1236,36 +1238,6 @@ def _inside(milepost: np.ndarray, intervals: list[tuple[float, float]]) -> np.nd
     for lo, hi in intervals:
         m |= (milepost >= lo) & (milepost <= hi)
     return m
-
-
-def _void_passes(folder: SurveyFolder, scratch: Path, void) -> None:
-    """The passes' predicted h inside the intervals with the hanging-tie basin at the pass's
-    nominal load, on the re-inverted modulus."""
-    from pipeline.lab.compare import modulus_at
-
-    cfg = folder.config
-    a_m = read_vehicle_toml(folder.vehicle_toml).axle_spacing_m
-    intervals = _void_intervals(folder, void)
-    path = scratch / "derived" / "residuals.parquet"
-    res = pl.read_parquet(path)
-    stiff = pl.read_parquet(scratch / "derived" / "stiffness.parquet",
-                            columns=["rail", "milepost", "u_MPa"])
-    pred = res["predicted"].to_numpy().copy()
-    for run in folder.passes:
-        P_pass = run.nominal_wheel_kN or cfg.nominal_wheel_kN
-        table = void.basin_table_mm(P_pass, cfg.rail.EI_Nm2, cfg.sensor.distance_m, a_m)
-        for rail in ("L", "R"):
-            m = ((res["source"] == f"passes/{run.run_id}") & (res["rail"] == rail)).to_numpy()
-            m &= _inside(res["milepost"].to_numpy(), intervals)
-            if not m.any():
-                continue
-            st = stiff.filter(pl.col("rail") == rail)
-            u = modulus_at(res["milepost"].to_numpy()[m], st["milepost"].to_numpy(),
-                           st["u_MPa"].cast(pl.Float64).fill_null(np.nan).to_numpy())
-            yr = void.basin_yr_mm(u, table)
-            pred[m] = np.where(np.isfinite(u), cfg.sensor.H_mm - yr, pred[m])
-    res.with_columns(predicted=pred, residual=pl.col("measured") - pl.Series(pred)
-                     ).write_parquet(path)
 
 
 def _diag_on_rows(base: pl.DataFrame, other: pl.DataFrame) -> np.ndarray:

@@ -14,8 +14,9 @@ its wheel loads, so memory stays flat with survey length.
 from __future__ import annotations
 
 import json
+import os
 import pickle
-import shutil
+import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -439,11 +440,15 @@ def save_plan(params: VehicleParams, track_path: Path, laws: ForceLaws, chunk_m:
     n = p.n_chunks
     batches = [list(range(i, min(i + chunks_per_batch, n))) for i in range(0, n, chunks_per_batch)]
     folder = track_path / "batches"
-    shutil.rmtree(folder, ignore_errors=True)
-    folder.mkdir(parents=True)
-    for i, b in enumerate(batches):
-        with open(folder / f"{i:04d}.pkl", "wb") as fh:
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, b in enumerate(batches):  # each file whole or absent (temp + rename): the diagnosis
+        tmp = folder / f".{i:04d}.{os.getpid()}.{threading.get_ident()}.tmp"  # may plan one
+        with open(tmp, "wb") as fh:  # scratch folder from two threads at once
             pickle.dump(p.subset(b), fh)
+        tmp.replace(folder / f"{i:04d}.pkl")
+    for old in folder.glob("*.pkl"):  # a longer plan's batches, left from an earlier run
+        if old.stem.isdigit() and int(old.stem) >= len(batches):
+            old.unlink(missing_ok=True)
     return {"n_chunks": int(n), "km": float((p.x_m[-1] - p.x_m[0]) / 1000.0),
             "batches": batches}
 

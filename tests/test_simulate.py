@@ -112,6 +112,17 @@ def test_void_effect_changes_wheel_loads_only_at_its_interval(tmp_path):
     # ... except where the rail deflects less than a 2 mm gap allows even on the stiffest
     # modulus of the table (this survey has no void): read as that modulus, 400 MPa
     np.testing.assert_allclose(u1[~ok], Void.U_GRID_MPA[-1])
+    # a pass at the main run's load, predicted on that modulus through the same basin
+    # (Void.pass_yr_mm, what compare does inside the intervals), gives the main run's yr back
+    from types import SimpleNamespace
+
+    ctx = SimpleNamespace(trackstiff=cfg.trackstiff, config_file="survey.toml", cache={},
+                          EI_Nm2=cfg.rail.EI_Nm2, distance_m=cfg.sensor.distance_m,
+                          axle_spacing_m=a_m)
+    mp_in = j["milepost"].to_numpy()[inside]
+    back = Void(g_mm=2.0).pass_yr_mm(ctx, "L", mp_in[ok], u1[ok],
+                                     np.full(ok.sum(), cfg.nominal_wheel_kN), np.zeros(ok.sum()))
+    np.testing.assert_allclose(back, yr[ok], rtol=5e-3)
     KE = two_wheel(u1, j["P_kN"].to_numpy()[inside], cfg.rail.EI_Nm2, cfg.sensor.distance_m,
                    a_m)[2]
     np.testing.assert_allclose(j["KE_kN_per_mm_v"].to_numpy()[inside], KE, rtol=1e-9)

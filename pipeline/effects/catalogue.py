@@ -201,6 +201,28 @@ class Void(Effect):
             KE[sel] = two_wheel(u[sel], P_kN[sel], *geometry)[2]
         return u, KE
 
+    def pass_yr_mm(self, ctx: Any, rail: str, milepost: np.ndarray, u_MPa: np.ndarray,
+                   P_kN: np.ndarray, yr_mm: np.ndarray) -> np.ndarray:
+        """Inside the intervals, a pass's yr (mm) on the hanging-tie basin of the (supported)
+        modulus ``u_MPa`` at its load (table at the median load, scaled by ``P/P0``)."""
+        intervals = self.intervals or self.intervals_from(ctx.trackstiff, ctx.config_file)
+        P_kN = np.broadcast_to(np.asarray(P_kN, dtype=float), np.shape(u_MPa))
+        if not intervals or self["alpha"] >= 1.0 or not np.isfinite(P_kN).any():
+            return yr_mm
+        yr = np.array(yr_mm, dtype=float)
+        P0 = float(np.nanmedian(P_kN))
+        geometry = (ctx.EI_Nm2, ctx.distance_m, ctx.axle_spacing_m)
+        for mp0, mp1, g_left, g_right in intervals:
+            g = g_left if rail == "L" else g_right
+            sel = (milepost >= mp0) & (milepost <= mp1) & np.isfinite(u_MPa)
+            if g <= 0 or not sel.any():
+                continue
+            key = ("void", g, self["alpha"], P0, *geometry)
+            if key not in ctx.cache:
+                ctx.cache[key] = Void(g_mm=g, alpha=self["alpha"]).basin_table_mm(P0, *geometry)
+            yr[sel] = self.basin_yr_mm(u_MPa[sel], ctx.cache[key]) * P_kN[sel] / P0
+        return yr
+
     def supported_u_MPa(self, yr_mm: np.ndarray, table_mm: np.ndarray) -> np.ndarray:
         """The sound track's modulus (MPa) whose hanging-tie basin (``table_mm``, at the
         run's load) deflects the rail by ``yr_mm`` (> 0): the inversion inside an interval."""

@@ -92,6 +92,13 @@ class Effect:
         the basin itself (void); baseline: unchanged."""
         return u_MPa, KE_kN_per_mm
 
+    def pass_yr_mm(self, ctx: Any, rail: str, milepost: Any, u_MPa: Any, P_kN: Any,
+                   yr_mm: Any) -> Any:
+        """A pass's predicted rail deflection (mm) at aligned ``milepost`` on modulus
+        ``u_MPa`` under ``P_kN``, for effects that change the basin (void); baseline: the
+        inversion model's forward ``yr_mm`` unchanged."""
+        return yr_mm
+
     def inversion_params(self) -> dict[str, Any]:
         return {}
 
