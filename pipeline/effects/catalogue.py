@@ -172,55 +172,56 @@ class Void(Effect):
         lu = np.log(np.clip(u_MPa, self.U_GRID_MPA[0], self.U_GRID_MPA[-1]))
         return np.exp(np.interp(lu, np.log(self.U_GRID_MPA), np.log(table_mm)))
 
+    def _interval_tables(self, ctx: Any, rail: str, milepost: np.ndarray, P0_kN: float):
+        """``(inside mask, basin table at P0_kN)`` per interval with a gap on ``rail``, the
+        tables cached in ``ctx.cache``; nothing at the baseline or without intervals."""
+        intervals = self.intervals or self.intervals_from(ctx.trackstiff, ctx.config_file)
+        if self["alpha"] >= 1.0:
+            return
+        geometry = (ctx.EI_Nm2, ctx.distance_m, ctx.axle_spacing_m)
+        for mp0, mp1, g_left, g_right in intervals:
+            g = g_left if rail == "L" else g_right
+            inside = (milepost >= mp0) & (milepost <= mp1)
+            if g <= 0 or not inside.any():
+                continue
+            key = ("void", g, self["alpha"], P0_kN, *geometry)
+            if key not in ctx.cache:
+                ctx.cache[key] = Void(g_mm=g, alpha=self["alpha"]).basin_table_mm(P0_kN,
+                                                                                  *geometry)
+            yield inside, ctx.cache[key]
+
     def adjust_inversion(self, ctx: Any, rail: str, yr_mm: np.ndarray, P_kN: np.ndarray,
                          u_MPa: np.ndarray, KE_kN_per_mm: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Inside the intervals (the samples' ``milepost`` in ``ctx.deflection``), the modulus
         of the sound track whose hanging-tie basin gives the measured ``yr_mm`` at the run's
         nominal load (scaled by ``P0/P`` where the load differs), and KE its Winkler KE at
-        ``P_kN``: what the simulation's void law expects. Tables are cached in ``ctx.cache``
-        per gap. Elsewhere, and at the baseline, unchanged."""
+        ``P_kN``: what the simulation's void law expects. Elsewhere, and at the baseline,
+        unchanged."""
         from pipeline.stiffness.winkler import two_wheel
 
-        intervals = self.intervals or self.intervals_from(ctx.trackstiff, ctx.config_file)
-        if not intervals or self["alpha"] >= 1.0:
-            return u_MPa, KE_kN_per_mm
-        mp = ctx.deflection["milepost"].to_numpy()
         u, KE = np.array(u_MPa, dtype=float), np.array(KE_kN_per_mm, dtype=float)
         P0 = ctx.nominal_wheel_kN
-        geometry = (ctx.EI_Nm2, ctx.distance_m, ctx.axle_spacing_m)
-        for mp0, mp1, g_left, g_right in intervals:
-            g = g_left if rail == "L" else g_right
-            sel = (mp >= mp0) & (mp <= mp1) & np.isfinite(yr_mm) & (yr_mm > 0)
-            if g <= 0 or not sel.any():
-                continue
-            key = ("void", g, self["alpha"], P0, *geometry)
-            if key not in ctx.cache:
-                ctx.cache[key] = Void(g_mm=g, alpha=self["alpha"]).basin_table_mm(P0, *geometry)
-            u[sel] = self.supported_u_MPa(yr_mm[sel] * P0 / P_kN[sel], ctx.cache[key])
-            KE[sel] = two_wheel(u[sel], P_kN[sel], *geometry)[2]
+        mp = ctx.deflection["milepost"].to_numpy()
+        for inside, table in self._interval_tables(ctx, rail, mp, P0):
+            sel = inside & np.isfinite(yr_mm) & (yr_mm > 0)
+            u[sel] = self.supported_u_MPa(yr_mm[sel] * P0 / P_kN[sel], table)
+            KE[sel] = two_wheel(u[sel], P_kN[sel], ctx.EI_Nm2, ctx.distance_m,
+                                ctx.axle_spacing_m)[2]
         return u, KE
 
     def pass_yr_mm(self, ctx: Any, rail: str, milepost: np.ndarray, u_MPa: np.ndarray,
                    P_kN: np.ndarray, yr_mm: np.ndarray) -> np.ndarray:
         """Inside the intervals, a pass's yr (mm) on the hanging-tie basin of the (supported)
         modulus ``u_MPa`` at its load (table at the median load, scaled by ``P/P0``)."""
-        intervals = self.intervals or self.intervals_from(ctx.trackstiff, ctx.config_file)
         P_kN = np.broadcast_to(np.asarray(P_kN, dtype=float), np.shape(u_MPa))
-        if not intervals or self["alpha"] >= 1.0 or not np.isfinite(P_kN).any():
+        if not np.isfinite(P_kN).any():
             return yr_mm
         yr = np.array(yr_mm, dtype=float)
         P0 = float(np.nanmedian(P_kN))
-        geometry = (ctx.EI_Nm2, ctx.distance_m, ctx.axle_spacing_m)
-        for mp0, mp1, g_left, g_right in intervals:
-            g = g_left if rail == "L" else g_right
-            sel = (milepost >= mp0) & (milepost <= mp1) & np.isfinite(u_MPa)
-            if g <= 0 or not sel.any():
-                continue
-            key = ("void", g, self["alpha"], P0, *geometry)
-            if key not in ctx.cache:
-                ctx.cache[key] = Void(g_mm=g, alpha=self["alpha"]).basin_table_mm(P0, *geometry)
-            yr[sel] = self.basin_yr_mm(u_MPa[sel], ctx.cache[key]) * P_kN[sel] / P0
+        for inside, table in self._interval_tables(ctx, rail, milepost, P0):
+            sel = inside & np.isfinite(u_MPa)
+            yr[sel] = self.basin_yr_mm(u_MPa[sel], table) * P_kN[sel] / P0
         return yr
 
     def supported_u_MPa(self, yr_mm: np.ndarray, table_mm: np.ndarray) -> np.ndarray:
