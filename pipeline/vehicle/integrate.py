@@ -442,7 +442,8 @@ def _run_one(y0, xb, h, nsteps, nsub, tstep, dx_out, veh, off, T, x0, idx, vcons
                 Sout[:, j] = y
     used[0] = taken
     if filt and taken > 0:
-        _filtfilt(lp, Rq[: taken + 1 + 2 * pad], pad, dts, xs[: taken + 1] if timed else xs,
+        q = min(pad, taken)  # the odd extension reflects about the ends: at most N - 1 rows
+        _filtfilt(lp, Rq[pad - q: pad + taken + 1 + q], q, dts, xs[: taken + 1] if timed else xs,
                   nsub, dx_out, Qout)
     return refined
 
