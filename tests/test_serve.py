@@ -137,6 +137,8 @@ def test_serve_registers_cron_deployment_and_executes_a_run(tmp_path, prefect_se
     n_samples = sum(1 for _ in open(inbox / survey_id / "deflection.csv")) - 1
     log = tmp_path / "serve.log"
     env = {**prefect_server["env"], "PREFECT_RUNNER_POLL_FREQUENCY": "1"}
+    t_registered = datetime.now(UTC)  # the scheduler plans runs after this (not after the check:
+    # a test that spans 02:00 UTC would see the 02:00 run planned before it started)
     with open(log, "w") as out:
         serve = subprocess.Popen(
             [sys.executable, "-m", "trackstiff.cli", "serve", str(inbox),
@@ -178,10 +180,9 @@ def test_serve_registers_cron_deployment_and_executes_a_run(tmp_path, prefect_se
         # The server's scheduler turned the cron into future runs at 02:00 UTC.
         future = _wait("scheduled runs from the cron", lambda: _scheduled_runs(client, dep.id),
                        30, log)
-        now = datetime.now(UTC)
         for fr in future:
             t = fr.expected_start_time.astimezone(UTC)
-            assert t > now and (t.hour, t.minute, t.second) == (2, 0, 0), t
+            assert t > t_registered and (t.hour, t.minute, t.second) == (2, 0, 0), t
 
         # A broken folder beside it: the next run skips the unchanged survey and ends Failed
         # with the broken folder's one-line reason.

@@ -25,9 +25,11 @@ lowpass_hz=25)`` applies it at the integration step, before the loads are sample
 from __future__ import annotations
 
 import math
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -67,6 +69,12 @@ from pipeline.vehicle.model import (
 )
 from pipeline.vehicle.params import VehicleParams
 from pipeline.vehicle.reference import output_grid
+
+# numba leaves LLVM's SLP vectoriser off; the kernels' eight-wheel straight-line code needs it
+# (the filter 4x, docs/vehicle.md). It reorders no arithmetic that fastmath does not already
+# allow. Set NUMBA_SLP_VECTORIZE=0 to keep numba's default.
+if "NUMBA_SLP_VECTORIZE" not in os.environ:
+    numba.config.SLP_VECTORIZE = 1
 
 N_Y = 2 * N_DOF  # kernel state: [q, q'] (x is the independent variable)
 # Track input per wheel and position: KE (N/m), r (m), r'*v (m/s), c_t (N s/m), and for the
@@ -503,9 +511,22 @@ def _filtfilt(lp, X, p, dts, xs, nsub, dx, Qout):
 def _lp_pass(lp, X, dt, e0, e1, step, c, z):
     """Samples ``e0, e0+step, ..`` (to ``e1`` excluded) of ``X`` (E, 8) through both sections
     (transposed direct form II), in place; sample e's interval is ``dt[e-1]`` going forward,
-    ``dt[e]`` going back. Coefficients are recomputed only when the interval changes."""
+    ``dt[e]`` going back. Coefficients are recomputed only when the interval changes.
+
+    The eight wheels' recursions are written out, their delays in scalars (``s<k><wheel>``):
+    the compiler packs such straight-line code into vector instructions (SLP, switched on
+    below the imports), 10.5 ns a sample against 46.5 ns for the same loop over an array of
+    eight (aliasing of the delay arrays keeps that loop scalar); results are bit-identical.
+    """
     last = -1.0
-    z0, z1, z2, z3 = z[0].copy(), z[1].copy(), z[2].copy(), z[3].copy()
+    s00, s01, s02, s03, s04, s05, s06, s07 = (
+        z[0, 0], z[0, 1], z[0, 2], z[0, 3], z[0, 4], z[0, 5], z[0, 6], z[0, 7])
+    s10, s11, s12, s13, s14, s15, s16, s17 = (
+        z[1, 0], z[1, 1], z[1, 2], z[1, 3], z[1, 4], z[1, 5], z[1, 6], z[1, 7])
+    s20, s21, s22, s23, s24, s25, s26, s27 = (
+        z[2, 0], z[2, 1], z[2, 2], z[2, 3], z[2, 4], z[2, 5], z[2, 6], z[2, 7])
+    s30, s31, s32, s33, s34, s35, s36, s37 = (
+        z[3, 0], z[3, 1], z[3, 2], z[3, 3], z[3, 4], z[3, 5], z[3, 6], z[3, 7])
     b0 = b1 = b2 = a1 = a2 = B0 = B1 = B2 = A1 = A2 = 0.0
     for e in range(e0, e1, step):
         d = dt[e - 1] if step > 0 else dt[e]
@@ -514,17 +535,78 @@ def _lp_pass(lp, X, dt, e0, e1, step, c, z):
             last = d
             b0, b1, b2, a1, a2 = c[0, 0], c[0, 1], c[0, 2], c[0, 3], c[0, 4]
             B0, B1, B2, A1, A2 = c[1, 0], c[1, 1], c[1, 2], c[1, 3], c[1, 4]
-        row = X[e]
-        for w in range(8):  # the wheels are independent: this loop vectorises
-            x = row[w]
-            y1 = b0 * x + z0[w]
-            z0[w] = b1 * x - a1 * y1 + z1[w]
-            z1[w] = b2 * x - a2 * y1
-            y2 = B0 * y1 + z2[w]
-            z2[w] = B1 * y1 - A1 * y2 + z3[w]
-            z3[w] = B2 * y1 - A2 * y2
-            row[w] = y2
-    z[0], z[1], z[2], z[3] = z0, z1, z2, z3
+        x = X[e, 0]
+        y = b0 * x + s00
+        s00 = b1 * x - a1 * y + s10
+        s10 = b2 * x - a2 * y
+        u = B0 * y + s20
+        s20 = B1 * y - A1 * u + s30
+        s30 = B2 * y - A2 * u
+        X[e, 0] = u
+        x = X[e, 1]
+        y = b0 * x + s01
+        s01 = b1 * x - a1 * y + s11
+        s11 = b2 * x - a2 * y
+        u = B0 * y + s21
+        s21 = B1 * y - A1 * u + s31
+        s31 = B2 * y - A2 * u
+        X[e, 1] = u
+        x = X[e, 2]
+        y = b0 * x + s02
+        s02 = b1 * x - a1 * y + s12
+        s12 = b2 * x - a2 * y
+        u = B0 * y + s22
+        s22 = B1 * y - A1 * u + s32
+        s32 = B2 * y - A2 * u
+        X[e, 2] = u
+        x = X[e, 3]
+        y = b0 * x + s03
+        s03 = b1 * x - a1 * y + s13
+        s13 = b2 * x - a2 * y
+        u = B0 * y + s23
+        s23 = B1 * y - A1 * u + s33
+        s33 = B2 * y - A2 * u
+        X[e, 3] = u
+        x = X[e, 4]
+        y = b0 * x + s04
+        s04 = b1 * x - a1 * y + s14
+        s14 = b2 * x - a2 * y
+        u = B0 * y + s24
+        s24 = B1 * y - A1 * u + s34
+        s34 = B2 * y - A2 * u
+        X[e, 4] = u
+        x = X[e, 5]
+        y = b0 * x + s05
+        s05 = b1 * x - a1 * y + s15
+        s15 = b2 * x - a2 * y
+        u = B0 * y + s25
+        s25 = B1 * y - A1 * u + s35
+        s35 = B2 * y - A2 * u
+        X[e, 5] = u
+        x = X[e, 6]
+        y = b0 * x + s06
+        s06 = b1 * x - a1 * y + s16
+        s16 = b2 * x - a2 * y
+        u = B0 * y + s26
+        s26 = B1 * y - A1 * u + s36
+        s36 = B2 * y - A2 * u
+        X[e, 6] = u
+        x = X[e, 7]
+        y = b0 * x + s07
+        s07 = b1 * x - a1 * y + s17
+        s17 = b2 * x - a2 * y
+        u = B0 * y + s27
+        s27 = B1 * y - A1 * u + s37
+        s37 = B2 * y - A2 * u
+        X[e, 7] = u
+    z[0, 0], z[0, 1], z[0, 2], z[0, 3], z[0, 4], z[0, 5], z[0, 6], z[0, 7] = (
+        s00, s01, s02, s03, s04, s05, s06, s07)
+    z[1, 0], z[1, 1], z[1, 2], z[1, 3], z[1, 4], z[1, 5], z[1, 6], z[1, 7] = (
+        s10, s11, s12, s13, s14, s15, s16, s17)
+    z[2, 0], z[2, 1], z[2, 2], z[2, 3], z[2, 4], z[2, 5], z[2, 6], z[2, 7] = (
+        s20, s21, s22, s23, s24, s25, s26, s27)
+    z[3, 0], z[3, 1], z[3, 2], z[3, 3], z[3, 4], z[3, 5], z[3, 6], z[3, 7] = (
+        s30, s31, s32, s33, s34, s35, s36, s37)
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
