@@ -463,7 +463,8 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, ind
     lo = p.x_m[p.i_begin.min()] - wheel_offsets_m(params)[-1] - 1.0
     window = (lo, p.x_m[p.i_stop.max()] + 1.0)
     track, layout, speed = load_track(track_path, case, window)
-    laws = laws.window(Track.trusted(*_meta_grid(track_path)).window_nodes(*window))
+    i0 = round((track.x0_m - track_meta(track_path)["x0_m"]) / track.dx_m)  # the window's nodes
+    laws = laws.window((i0, i0 + track.n))
     results = run_batch(params, track, speed, p, range(p.n_chunks), laws=laws)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(".tmp")
@@ -490,14 +491,6 @@ def run_batch_to_parquet(params: VehicleParams, track_path: Path, case: str, ind
             rows += table.num_rows
     tmp.replace(out_path)  # a part exists only when whole (the flow's cache trusts it)
     return rows
-
-
-def _meta_grid(track_path: Path) -> tuple:
-    """``(x0_m, dx_m, *arrays)`` of a saved track with its KE arrays memory-mapped: enough
-    for ``Track.trusted(...).window_nodes`` without reading them."""
-    meta = track_meta(track_path)
-    a = [np.load(track_path / f"{name}.npy", mmap_mode="r") for name in _TRACK_FILES[:4]]
-    return meta["x0_m"], meta["dx_m"], *a
 
 
 def write_meta(path: Path, meta: dict) -> None:
