@@ -202,6 +202,45 @@ def fit_tags(
     return fit
 
 
+# ---------------------------------------------------------------- rail profile
+
+PROFILE_GAP_M = 1.0  # a longer gap between geometry samples is bridged by a straight line
+
+
+def profile_at(x_m: np.ndarray, profile_mm: np.ndarray, at_m: np.ndarray,
+               gap_m: float = PROFILE_GAP_M) -> np.ndarray:
+    """The unloaded rail level (mm) at positions ``at_m`` (m) from the geometry car's samples
+    ``profile_mm`` at ``x_m`` (m, any order; NaNs skipped).
+
+    A cubic spline through the samples (not-a-knot ends): the profile is a smooth curve
+    sampled every foot, and its shortest wavelengths (1-2 m, physics.md's profile band) have
+    only 3-7 samples each, where a straight line between samples loses 27 % of a 1 m wave's
+    amplitude and the spline 1.2 % (tests/test_align.py). The wheel loads respond to the
+    level's curvature, so that loss reads as a model error of a few tenths of a kN at
+    25 m/s (docs/vehicle.md). Across a gap longer than ``gap_m`` (dropouts), and outside the
+    samples, the level is a straight line / the end value, as before. The spline's end
+    conditions reach about 0.27 times less per sample inwards: callers that interpolate a
+    stretch give it at least 20 samples beyond each end to equal a whole-run spline.
+    """
+    from scipy.interpolate import CubicSpline
+
+    x = np.asarray(x_m, dtype=float)
+    y = np.asarray(profile_mm, dtype=float)
+    at = np.asarray(at_m, dtype=float)
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if x.size > 1 and not (np.diff(x) > 0).all():
+        x, first = np.unique(x, return_index=True)  # sorted; a repeated position keeps one
+        y = y[first]
+    if x.size < 4:
+        return np.interp(at, x, y) if x.size else np.zeros_like(at)
+    out = CubicSpline(x, y, bc_type="not-a-knot", extrapolate=False)(at)
+    k = np.clip(np.searchsorted(x, at), 1, x.size - 1)
+    linear = (at < x[0]) | (at > x[-1]) | (x[k] - x[k - 1] > gap_m)
+    out[linear] = np.interp(at[linear], x, y)
+    return out
+
+
 # ---------------------------------------------------------------- geometry offset
 
 

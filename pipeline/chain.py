@@ -518,8 +518,8 @@ class InversionContext:
         name = f"profile_{'left' if rail == 'L' else 'right'}_mm"
         geo = pl.read_parquet(self.work / "aligned" / "geometry.parquet",
                               columns=["milepost", name]).sort("milepost")
-        col = geo[name].fill_null(strategy="forward").fill_null(strategy="backward")
-        out = geo["milepost"].to_numpy() * M_PER_MI, col.fill_null(0.0).to_numpy()
+        # gaps stay NaN: align.profile_at bridges them with straight lines
+        out = geo["milepost"].to_numpy() * M_PER_MI, geo[name].cast(pl.Float64).to_numpy()
         if self.profiles is not None:
             self.profiles[rail] = out
         return out
@@ -818,6 +818,30 @@ def simulate_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
 COMPARE_SPACING_M = 1.0  # residuals kept about every metre of each channel
 
 
+def _within_main_tags(work: Path, milepost: np.ndarray) -> np.ndarray:
+    """True at mileposts between the main run's first and last used tag.
+
+    Compared runs are compared only where both their positions and the main run's are fixed
+    by tags on both sides: beyond a run's end tags its position is the odometer's
+    extrapolation, and a slip there (0.1-0.3 m) shifts the loads of a 27 m/s ride by more
+    than a kN, an error of the alignment that the model lab would otherwise read as physics
+    (a shift looks like damping's phase lag). docs/lab.md."""
+    span = (pl.scan_parquet(work / "aligned" / "deflection.parquet")
+            .filter(pl.col("inside_tags"))
+            .select(pl.col("milepost").min().alias("lo"), pl.col("milepost").max().alias("hi"))
+            .collect().row(0))
+    if span[0] is None or span[0] == span[1]:  # one tag or none: nothing better to go by
+        return np.ones(np.shape(milepost), dtype=bool)
+    return (milepost >= span[0]) & (milepost <= span[1])
+
+
+def _between_tags(fit: align.TagFit, odometer_m: np.ndarray) -> np.ndarray:
+    """True between a compared run's first and last used tag (all, with a single tag)."""
+    if len(fit.s_m) < 2:
+        return np.ones(np.shape(odometer_m), dtype=bool)
+    return fit.inside(odometer_m)
+
+
 def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_model,
                    effects) -> list:
     """A pass's h_left/h_right against the main run's modulus, this pass's car and load."""
@@ -831,8 +855,10 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
     odo = d["odometer_m"].to_numpy()
     s_axle = fit.s_of_odometer(odo)
     keep = sample_every(s_axle, COMPARE_SPACING_M)
-    d = d[keep].with_columns(s_axle_m=s_axle[keep])
     milepost = (s_axle[keep] + sign * cfg.sensor.distance_m) / M_PER_MI
+    placed = _between_tags(fit, odo[keep]) & _within_main_tags(work, milepost)
+    keep, milepost = keep[placed], milepost[placed]
+    d = d[keep].with_columns(s_axle_m=s_axle[keep])
     forward = forward_yr(inv_model["inversion"], cfg.rail.EI_Nm2, cfg.sensor.distance_m,
                          vehicle.axle_spacing_m, inv_model.get("y_c_mm") or 5.0)
     P0 = run.nominal_wheel_kN or cfg.nominal_wheel_kN
@@ -901,6 +927,9 @@ def _validation_channels(folder: SurveyFolder, work: Path, run, reference,
     inside = (x >= lo + sim["info"]["overlap_m"]) & (x <= hi)
     idx = sample_every(x, COMPARE_SPACING_M)  # one grid whatever the transient's length,
     idx = idx[inside[idx]]  # so that model runs with other effects compare on the same rows
+    idx = idx[_between_tags(fit, odo[idx]) & _within_main_tags(work, layout.milepost(x[idx]))]
+    if idx.size == 0:
+        return [], [f"{prefix}: no sample between tags of both this run and the main run"]
     at = spline(x[idx])
     out = []
     for i, name in enumerate(WHEEL_NAMES):
@@ -1153,6 +1182,7 @@ DIAGNOSE_TOUCH = 0.05  # a sample whose prediction the fit moves by more (noise-
 DIAGNOSE_GN_STEPS = 2  # Gauss-Newton refits (each one evaluation) after the probes
 DIAGNOSE_REFINE = 1  # a screen passer's further iterations (fresh sensitivities) to confirm it
 DIAGNOSE_TRUST = 8.0  # a Gauss-Newton step moves each parameter at most this many probe steps
+DIAGNOSE_FOLD_REACH = 1.0  # a fold's fit moves each parameter at most this many probe steps
 _INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params", "adjust_inversion")
 
 
@@ -1349,6 +1379,12 @@ def _diag_fit(cand, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray, v: np.nd
             J = dg.broyden(em.J, x_new - em.x0, em.r0 - z_new)
             em = dg.Emulator(z_new, J, x_new, cand.lo, cand.hi)
             x = x_new
+        # the folds refit on the emulator, which is linear and was built here: within one
+        # probe step of the all-blocks fit (beyond it, e.g. track_damping's weakly identified
+        # exponent, a fold's linear optimum can sit where the model disagrees by 10 %)
+        reach = DIAGNOSE_FOLD_REACH * np.abs(cand.x_probe - cand.x_baseline)
+        em = dg.Emulator(em.r0, em.J, em.x0, np.maximum(cand.lo, em.x0 - reach),
+                         np.minimum(cand.hi, em.x0 + reach))
     held = dg.heldout(z_cur, em, v, folds)
     return _Tried(cand, x, em.r0, z_cur - em.r0, held, n_eval[0], em, tuple(specs),
                   confirmed=not cand.knobs)
@@ -1472,14 +1508,22 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
         on_bound = [k.param for k, xv in zip(t.cand.knobs, t.x, strict=True)
                     if np.isclose(xv, k.hi) and not np.isclose(k.hi, k.baseline)]
         why = []
-        if not p_adj_all[i, g] < alpha:
-            why.append(f"held-out reduction not clearly above {threshold_pct:g} %")
-        if worse:
-            why.append(f"clearly worse on {', '.join(worse)}")
-        if not stable:
-            why.append("not stable across folds")
-        if on_bound and not screen:  # the screen's fit may still be on its way
-            why.append(f"fit on the bound of {', '.join(on_bound)} (implausible)")
+        if screen:
+            # the screen only picks what to confirm with model runs, where the emulator's
+            # folds can err by several % (its fits far from where it was built): a point
+            # estimate above the threshold earns the model runs; every criterion is then
+            # applied to those runs' held-out residuals
+            if not red[g] > threshold_pct:
+                why.append(f"held-out reduction not above {threshold_pct:g} % (screen)")
+        else:
+            if not p_adj_all[i, g] < alpha:
+                why.append(f"held-out reduction not clearly above {threshold_pct:g} %")
+            if worse:
+                why.append(f"clearly worse on {', '.join(worse)}")
+            if not stable:
+                why.append("not stable across folds")
+            if on_bound:
+                why.append(f"fit on the bound of {', '.join(on_bound)} (implausible)")
         if not on_g.any() or not np.any(np.abs(t.column[on_g]) > DIAGNOSE_TOUCH):
             why = ["its fit changes no prediction (it stays at the baseline)"]
         out.append({"tried": t, "source": groups.names[g], "group": g,

@@ -26,6 +26,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.align import profile_at
 from pipeline.survey import M_PER_MI
 from pipeline.vehicle.integrate import LOWPASS_HZ, plan_chunks, run_batch
 from pipeline.vehicle.model import (
@@ -72,6 +73,12 @@ def _resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
 RowsFn = Callable[[str | None, float, float], pl.DataFrame]
 BLOCK_NODES = 1 << 18  # 65.5 km of 0.25 m nodes per block: a block's arrays are a few MB
 MARGIN_M = 50.0  # rows fetched beyond a block, so dropouts bridge across its edges
+# KE the track is laid with, at most / least: the two-wheel Winkler KE of the inversion
+# table's moduli (0.3-2000 MPa, 159 kN on 60 kg rail: 1.1-1437 kN/mm). Beyond them the
+# inversion extrapolates (quality below_range/above_range): a yr near zero (noise, or an
+# effect's correction larger than the deflection) reads as 10^5 kN/mm, which no track is and
+# which makes the ride's contact so stiff that it steps 100 times finer.
+TRACK_KE_RANGE_KN_PER_MM = (1.0, 1500.0)
 
 
 def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: Layout,
@@ -211,7 +218,8 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
             part = _bracketing_rows(rows, rail, x[0], x[-1], "KE_kN_per_mm")
             raw = _resample(part["chainage_m"].to_numpy(),
                             part["KE_kN_per_mm"].to_numpy().astype(float), x)
-            ke = smooth_stiffness(raw, dx_m, smooth_m)[b0 - h0: b1 - h0]
+            ke = smooth_stiffness(np.clip(raw, *TRACK_KE_RANGE_KN_PER_MM), dx_m,
+                                  smooth_m)[b0 - h0: b1 - h0]
             if not (np.isfinite(ke).all() and (ke > 0).all()):
                 raise ValueError(f"rail {rail}: no positive KE to lay the track with")
             arrays[k][b0:b1] = ke
@@ -221,9 +229,9 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
                 arrays[k][b0:b1] = 0.0
                 continue
             part = _bracketing_rows(rows, None, xb[0], xb[-1], f"profile_{side}_mm")
-            arrays[k][b0:b1] = _resample(part["chainage_m"].to_numpy(),
-                                         part[f"profile_{side}_mm"].to_numpy().astype(float),
-                                         xb)
+            arrays[k][b0:b1] = profile_at(part["chainage_m"].to_numpy(),
+                                          part[f"profile_{side}_mm"].to_numpy().astype(float),
+                                          xb)
 
 
 def _bracketing_rows(rows: RowsFn, rail: str | None, lo: float, hi: float,

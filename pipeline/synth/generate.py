@@ -8,6 +8,7 @@ vehicle model integrated by scipy's DOP853 in ``loads.py``); nothing here import
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -78,7 +79,25 @@ class Track:
         return np.exp(self._interp(x, self.log_u))
 
     def profile_at(self, x: np.ndarray) -> np.ndarray:
-        return self._interp(x, self.prof_mm)
+        """Unloaded rail level (mm, up), shape (2, m), at ``x`` (m): the curve the rides run
+        on (``loads.fine_track``: the vehicle model's cubic Hermite through the nodes with
+        Catmull-Rom slopes), so that the geometry car and the sensor see the rail the truth
+        car rides. Linear reading would differ from it by up to 29 % of a 1 m wave's amplitude
+        between nodes, which the rides would feel and no measurement could show."""
+        pos = (np.asarray(x, dtype=float) - self.grid.s0_m) / fields.DX_M
+        i = np.clip(np.floor(pos).astype(np.int64), 0, self.grid.n - 2)
+        t = np.clip(pos - i, 0.0, 1.0)  # outside the grid: the end value, as the rides
+        p0, p1 = self.prof_mm[..., i], self.prof_mm[..., i + 1]
+        m0, m1 = self._prof_step_mm[..., i], self._prof_step_mm[..., i + 1]
+        t2, t3 = t * t, t * t * t
+        return ((2 * t3 - 3 * t2 + 1) * p0 + (t3 - 2 * t2 + t) * m0 + (-2 * t3 + 3 * t2) * p1
+                + (t3 - t2) * m1)
+
+    @functools.cached_property
+    def _prof_step_mm(self) -> np.ndarray:
+        """Catmull-Rom node slopes of the profile, mm per grid step (one-sided at the ends:
+        ``np.gradient``, as ``pipeline.vehicle.model.Track.r_step_m`` for the rides)."""
+        return np.gradient(self.prof_mm, axis=-1)
 
     def curvature_deg_at(self, x: np.ndarray) -> np.ndarray:
         return self._interp(x, self.curv_deg)
