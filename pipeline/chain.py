@@ -1384,7 +1384,7 @@ def _diag_fit(cand, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray, v: np.nd
         # exponent, a fold's linear optimum can sit where the model disagrees by 10 %)
         reach = DIAGNOSE_FOLD_REACH * np.abs(cand.x_probe - cand.x_baseline)
         em = dg.Emulator(em.r0, em.J, em.x0, np.maximum(cand.lo, em.x0 - reach),
-                         np.minimum(cand.hi, em.x0 + reach))
+                         np.minimum(cand.hi, em.x0 + reach), cand.x_baseline)
     held = dg.heldout(z_cur, em, v, folds)
     return _Tried(cand, x, em.r0, z_cur - em.r0, held, n_eval[0], em, tuple(specs),
                   confirmed=not cand.knobs)
@@ -1524,6 +1524,12 @@ def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.n
                 why.append("not stable across folds")
             if on_bound:
                 why.append(f"fit on the bound of {', '.join(on_bound)} (implausible)")
+            if near is not None:  # a local effect: does its change reach two folds' tests?
+                share = np.array([np.sum(vt[m] * t.column[m] ** 2)
+                                  for m in (folds.test[f] & near for f in range(folds.n_folds))])
+                if share.sum() > 0 and share.max() > 0.9 * share.sum():
+                    why.append("its intervals lie in one fold's blocks: no held-out test "
+                               "(needs intervals in two blocks or more)")
         if not on_g.any() or not np.any(np.abs(t.column[on_g]) > DIAGNOSE_TOUCH):
             why = ["its fit changes no prediction (it stays at the baseline)"]
         out.append({"tried": t, "source": groups.names[g], "group": g,

@@ -79,6 +79,7 @@ MARGIN_M = 50.0  # rows fetched beyond a block, so dropouts bridge across its ed
 # effect's correction larger than the deflection) reads as 10^5 kN/mm, which no track is and
 # which makes the ride's contact so stiff that it steps 100 times finer.
 TRACK_KE_RANGE_KN_PER_MM = (1.0, 1500.0)
+NOISE_BIN_NODES = 512  # the KE noise level is measured on every 128 m of the grid
 
 
 def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: Layout,
@@ -203,23 +204,35 @@ def _grid(lo_hi: tuple[float, float], dx_m: float) -> _Grid:
 
 
 def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometry: bool,
-                dx_m: float, smooth_m: float, *, block_nodes: int) -> None:
-    """KE left/right (smoothed) and profile left/right into ``arrays`` (4 x grid.n), a block
-    of nodes at a time. The smoothing kernel reaches ``halo`` nodes: each block is computed
-    over its nodes plus a halo each side (reflecting only at the track's own ends), so a
-    block's values equal a whole-track computation's."""
+                dx_m: float, smooth_m: float, *, block_nodes: int,
+                denoise: bool = True) -> None:
+    """KE left/right (denoised, smoothed) and profile left/right into ``arrays``
+    (4 x grid.n), a block of nodes at a time. The samples' KE, clipped to
+    ``TRACK_KE_RANGE_KN_PER_MM``, is denoised as a compliance by the ICI rule
+    (``pipeline.stiffness.denoise``; its noise level measured on each ``NOISE_BIN_NODES``
+    nodes of the grid) and then smoothed over ``smooth_m`` as physics.md asks. Both
+    kernels reach ``halo`` nodes: each block is computed over its nodes plus a halo each side
+    (reflecting only at the track's own ends), so a block's values equal a whole-track
+    computation's."""
+    from pipeline.stiffness.denoise import binned_noise_sd, ici_smooth, reach_nodes
+
     sigma = 0.5 * smooth_m / dx_m
     halo = int(4.0 * sigma + 0.5) + 2  # gaussian_filter1d's radius at truncate=4, and spare
+    if denoise:
+        halo += reach_nodes(dx_m)
     for b0 in range(0, grid.n, block_nodes):
         b1 = min(grid.n, b0 + block_nodes)
         h0, h1 = max(0, b0 - halo), min(grid.n, b1 + halo)
+        if denoise:  # whole noise bins (on the track's grid), so that any block sees the same
+            h0 = h0 // NOISE_BIN_NODES * NOISE_BIN_NODES
+            h1 = min(grid.n, -(-h1 // NOISE_BIN_NODES) * NOISE_BIN_NODES)
         x = grid.x(h0, h1)
         for k, rail in enumerate(("L", "R")):
-            part = _bracketing_rows(rows, rail, x[0], x[-1], "KE_kN_per_mm")
-            raw = _resample(part["chainage_m"].to_numpy(),
-                            part["KE_kN_per_mm"].to_numpy().astype(float), x)
-            ke = smooth_stiffness(np.clip(raw, *TRACK_KE_RANGE_KN_PER_MM), dx_m,
-                                  smooth_m)[b0 - h0: b1 - h0]
+            raw = _raw_KE(rows, rail, x)
+            if denoise:
+                c = 1.0 / raw
+                raw = 1.0 / ici_smooth(c, dx_m, binned_noise_sd(c, NOISE_BIN_NODES))
+            ke = smooth_stiffness(raw, dx_m, smooth_m)[b0 - h0: b1 - h0]
             if not (np.isfinite(ke).all() and (ke > 0).all()):
                 raise ValueError(f"rail {rail}: no positive KE to lay the track with")
             arrays[k][b0:b1] = ke
@@ -232,6 +245,15 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
             arrays[k][b0:b1] = profile_at(part["chainage_m"].to_numpy(),
                                           part[f"profile_{side}_mm"].to_numpy().astype(float),
                                           xb)
+
+
+def _raw_KE(rows: RowsFn, rail: str, x: np.ndarray) -> np.ndarray:
+    """The samples' KE (kN/mm) of ``rail`` at the grid positions ``x`` (linear between
+    samples, dropouts bridged), clipped to ``TRACK_KE_RANGE_KN_PER_MM``."""
+    part = _bracketing_rows(rows, rail, x[0], x[-1], "KE_kN_per_mm")
+    raw = _resample(part["chainage_m"].to_numpy(),
+                    part["KE_kN_per_mm"].to_numpy().astype(float), x)
+    return np.clip(raw, *TRACK_KE_RANGE_KN_PER_MM)
 
 
 def _bracketing_rows(rows: RowsFn, rail: str | None, lo: float, hi: float,

@@ -82,7 +82,10 @@ def test_void_effect_changes_wheel_loads_only_at_its_interval(tmp_path):
     near = ((both["milepost"] - mid).abs() * 1609.344 < 30.0).to_numpy()
     far = ((both["milepost"] - mid).abs() * 1609.344 > 300.0).to_numpy()
     assert diff.to_numpy()[near].max() > 1.0  # kN: a 2 mm gap over 5 m is felt (1.7 kN)
-    assert diff.to_numpy()[far].max() < 0.05  # and nothing changes 300 m away
+    # and nothing changes 300 m away, but for the integrator's step fold: the void's law
+    # changes the stiffest contact and so the plan's step, and two rides stepping at other
+    # phases differ by their aliased >250 Hz content, up to 0.155 kN (BENCHMARKS.md, seams)
+    assert diff.to_numpy()[far].max() < 0.2
     assert base["survey_id"]
     # and in the inversion: inside the interval the deflection is the hanging-tie basin's, so
     # the supported track is stiffer than the plain inversion says (else the simulation's

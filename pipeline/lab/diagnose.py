@@ -188,24 +188,42 @@ class Emulator:
     x0: np.ndarray  # (p,)
     lo: np.ndarray
     hi: np.ndarray
+    xb: np.ndarray | None = None  # the baseline: where a fit that learns nothing stays
 
     def residual(self, x: np.ndarray) -> np.ndarray:
         return self.r0 - self.J @ (np.asarray(x, float) - self.x0)
 
 
+UNINFORMED_NORM = 0.01  # a fold's fit samples holding less of a sensitivity column's norm
+
+
 def fit_fold(em: Emulator, w: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Parameters (transformed) minimising ``sum(w r^2)`` over ``mask`` within the bounds
-    (bounded linear least squares); the anchor itself when there is nothing to fit."""
+    (bounded linear least squares). A parameter that the samples of ``mask`` hardly inform
+    (its weighted sensitivity there under ``UNINFORMED_NORM`` of its whole norm, i.e. under
+    1e-4 of the information: a local effect whose only interval is held out, seen by the fit
+    samples only through the tails of the ride's response) is set to the
+    baseline ``em.xb`` when given: the anchor ``x0`` was fitted on every sample, the held-out
+    ones included, and keeping it would let the test samples fit themselves."""
+    x = em.x0.copy()
     if em.J.shape[1] == 0 or not mask.any():
-        return em.x0.copy()
+        return x
     sw = np.sqrt(w[mask])[:, None]
     A = em.J[mask] * sw
-    b = em.r0[mask] * sw[:, 0]
     scale = np.linalg.norm(A, axis=0)
-    scale = np.where(scale > 0, scale, 1.0)
-    lo, hi = (em.lo - em.x0) * scale, (em.hi - em.x0) * scale
+    whole = np.linalg.norm(em.J * np.sqrt(w)[:, None], axis=0)
+    informed = scale > UNINFORMED_NORM * np.maximum(whole, 1e-300)
+    if em.xb is not None:
+        x[~informed] = em.xb[~informed]
+    if not informed.any():
+        return x
+    A, scale = A[:, informed], scale[informed]
+    b = (em.r0[mask] - em.J[mask][:, ~informed] @ (x - em.x0)[~informed]) * sw[:, 0]
+    lo = (em.lo - em.x0)[informed] * scale
+    hi = (em.hi - em.x0)[informed] * scale
     sol = optimize.lsq_linear(A / scale, b, bounds=(np.minimum(lo, 0), np.maximum(hi, 0)))
-    return em.x0 + sol.x / scale
+    x[informed] = em.x0[informed] + sol.x / scale
+    return x
 
 
 def broyden(J: np.ndarray, dx: np.ndarray, dr: np.ndarray) -> np.ndarray:
