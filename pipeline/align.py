@@ -214,10 +214,11 @@ def profile_at(x_m: np.ndarray, profile_mm: np.ndarray, at_m: np.ndarray,
 
     A cubic spline through the samples (not-a-knot ends): the profile is a smooth curve
     sampled every foot, and its shortest wavelengths (1-2 m, physics.md's profile band) have
-    only 3-7 samples each, where a straight line between samples loses 27 % of a 1 m wave's
-    amplitude and the spline 1.2 % (tests/test_align.py). The wheel loads respond to the
-    level's curvature, so that loss reads as a model error of a few tenths of a kN at
-    25 m/s (docs/vehicle.md). Across a gap longer than ``gap_m`` (dropouts), and outside the
+    only 3-7 samples each. Read on a 0.25 m grid, a straight line between samples errs by
+    31 % (RMS, of the wave's RMS) at 1 m, 14 % at 1.5 m and 8 % at 2 m; the spline by 5.4,
+    0.7 and 0.2 % (tests/test_align.py). The wheel loads respond to the level's curvature,
+    so the straight line's loss reads as a model error of a few tenths of a kN at 27 m/s
+    (docs/vehicle.md). Across a gap longer than ``gap_m`` (dropouts), and outside the
     samples, the level is a straight line / the end value, as before. The spline's end
     conditions reach about 0.27 times less per sample inwards: callers that interpolate a
     stretch give it at least 20 samples beyond each end to equal a whole-run spline.

@@ -16,6 +16,7 @@ import datetime as dt
 import hashlib
 import json
 import os
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -518,7 +519,8 @@ class InversionContext:
         name = f"profile_{'left' if rail == 'L' else 'right'}_mm"
         geo = pl.read_parquet(self.work / "aligned" / "geometry.parquet",
                               columns=["milepost", name]).sort("milepost")
-        # gaps stay NaN: align.profile_at bridges them with straight lines
+        geo = geo.filter(pl.col(name).is_not_null() & pl.col(name).is_not_nan())
+        # the samples only: interpolating across a gap bridges it with a straight line
         out = geo["milepost"].to_numpy() * M_PER_MI, geo[name].cast(pl.Float64).to_numpy()
         if self.profiles is not None:
             self.profiles[rail] = out
@@ -1230,6 +1232,25 @@ def diagnose_evaluate(survey_dir: str | Path, work_dir: str | Path, options: Cha
     key = hashlib.sha256(json.dumps(blob).encode()
                          ).hexdigest()[:16]  # compare (new code, new data): new evaluations
     scratch = work / "diagnose" / key
+    with _scratch_lock(scratch):  # two threads may ask for one model run (equal snapped
+        return _evaluate_in(survey_dir, work, scratch, folder, options, opts)  # fold fits)
+
+
+_SCRATCH_LOCKS: dict[str, threading.Lock] = {}
+_SCRATCH_LOCKS_GUARD = threading.Lock()
+
+
+def _scratch_lock(scratch: Path) -> threading.Lock:
+    """One lock per scratch folder of this process: the second asker of a model run waits for
+    the first and then reads its result (their files would otherwise collide)."""
+    with _SCRATCH_LOCKS_GUARD:
+        return _SCRATCH_LOCKS.setdefault(str(scratch), threading.Lock())
+
+
+def _evaluate_in(survey_dir, work: Path, scratch: Path, folder: SurveyFolder,
+                 options: ChainOptions, opts: ChainOptions) -> pl.DataFrame:
+    """:func:`diagnose_evaluate`'s work: ``options`` the base model's, ``opts`` the run's."""
+    effects = opts.effects
     done = scratch / "diagnose_eval.json"
     if done.exists():
         return pl.read_parquet(scratch / "derived" / "residuals.parquet")

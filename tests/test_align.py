@@ -239,3 +239,32 @@ def test_grid_and_resampling_pieces_equal_whole_arrays_exactly():
         cut = np.split(vals, np.sort(rng.choice(np.arange(1, len(vals)), 6, replace=False)))
         np.testing.assert_array_equal(np.concatenate(list(align._boxcar_pieces(cut, n))),
                                       align._boxcar(vals, n))
+
+
+def test_profile_spline_keeps_short_waves_and_bridges_gaps_straight():
+    """The geometry car samples the rail level every foot; the ride reads it on a 0.25 m grid.
+    A 1 m wave (the shortest of physics.md's profile band) has 3.3 samples per wavelength: a
+    straight line between samples errs by 31 % of the wave's RMS there (14 % at 1.5 m), the
+    cubic spline by 5.4 % (0.7 %); asserted: under 6 % and 1 %, and the straight line at
+    least 4 times worse. A gap longer than
+    ``PROFILE_GAP_M`` is bridged by a straight line (no spline overshoot across a dropout),
+    and unsorted or repeated samples are taken as positions."""
+    x = np.arange(0.0, 300.0, align.FT_M)
+    grid = np.arange(20.0, 280.0, 0.25)
+    for wavelength, bound in ((1.0, 0.06), (1.5, 0.01), (3.0, 0.002)):
+        y = np.sin(2 * np.pi * x / wavelength + 0.3)
+        exact = np.sin(2 * np.pi * grid / wavelength + 0.3)
+        err_spline = np.sqrt(np.mean((align.profile_at(x, y, grid) - exact) ** 2))
+        err_linear = np.sqrt(np.mean((np.interp(grid, x, y) - exact) ** 2))
+        assert err_spline < bound * np.sqrt(0.5), wavelength  # amplitude 1: RMS 0.707
+        assert err_linear > 4 * err_spline, wavelength
+    y = np.sin(2 * np.pi * x / 7.0)
+    y[(x > 100.0) & (x < 103.0)] = np.nan  # a 3 m dropout
+    at = np.array([100.5, 101.5, 102.5])
+    k0, k1 = np.flatnonzero(x <= 100.0)[-1], np.flatnonzero(x >= 103.0)[0]
+    straight = np.interp(at, [x[k0], x[k1]], [y[k0], y[k1]])
+    np.testing.assert_allclose(align.profile_at(x, y, at), straight, rtol=1e-12)
+    order = np.random.default_rng(1).permutation(x.size)
+    shuffled = np.concatenate([x[order], x[:5]]), np.concatenate([y[order], y[:5]])
+    np.testing.assert_allclose(align.profile_at(*shuffled, grid), align.profile_at(x, y, grid),
+                               rtol=1e-12, atol=1e-12, equal_nan=True)

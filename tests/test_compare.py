@@ -15,8 +15,9 @@ import pytest
 from pipeline.chain import SurveyChain
 from pipeline.stiffness.forward import forward_yr
 from pipeline.stiffness.invert import make_inversion
-from pipeline.survey import RailConfig
+from pipeline.survey import M_PER_MI, RailConfig
 from pipeline.synth import synth_survey
+from pipeline.synth.generate import LOAD_NOISE_KN
 from trackstiff.cli import main
 
 EI = RailConfig().EI_Nm2  # N m^2, the default rail of survey.toml
@@ -51,6 +52,7 @@ def lab(tmp_path_factory):
             work = tmp / "work" / f"{hidden}-{len(effects)}"
             SurveyChain(effects=effects).run(folder, work, tmp / "wh")
             out[(hidden, effects)] = json.loads((work / "compare.json").read_text())
+            out[("work", hidden, effects)] = work
     out["warehouse"] = tmp / "wh"
     return out
 
@@ -67,11 +69,38 @@ def test_clean_survey_is_predicted_to_its_noise(lab):
     floor = NOISE_MM * np.sqrt(1.0 + (100.0 / 159.0) ** 2)
     for ch in ("h_left", "h_right"):
         assert _rmse(cmp, ch) < 1.2 * floor, (ch, _rmse(cmp, ch), floor)
-    # loads: 1.5 kN noise at 500 Hz, 25 Hz filtered, plus the stiffness noise: well under the
-    # 8-10 kN the loads vary by
+    # loads: the instrumented car's 1.5 kN noise at 500 Hz, 25 Hz filtered (0.48 kN), and
+    # the model's own error: the stiffness noise left after denoising, the geometry read
+    # between its 1 ft samples. Within 1.4 times the noise: measured 0.58-0.62 kN (1.23-1.31
+    # times); 0.72-0.77 kN (1.52-1.61) before the spline profile, the synth's geometry on
+    # the ride's curve, the tag limits and the denoised stiffness (docs/vehicle.md)
+    from pipeline.vehicle.integrate import lowpass_25hz
+
+    white = np.random.default_rng(0).standard_normal(200_000) * LOAD_NOISE_KN
+    floor_kN = float(np.std(lowpass_25hz(white, 0.002)[1000:-1000]))
     for r in cmp["rmse_table"]:
         if r["unit"] == "kN":
-            assert r["rmse"] < 1.5 and r["rmse"] < 0.15 * r["measured_sd"], r
+            assert r["rmse"] < 1.4 * floor_kN and r["rmse"] < 0.1 * r["measured_sd"], r
+
+
+def test_compared_only_where_both_runs_are_placed_by_tags(lab):
+    """Beyond a run's end tags its position is the odometer's extrapolation: an odometer slip
+    there (0.1-0.3 m in the synth, as in service) moves a 27 m/s ride's loads by a kN. Every
+    compared row lies between the compared run's first and last tag and between the main
+    run's."""
+    work = lab[("work", None, ())]
+    res = pl.read_parquet(work / "derived" / "residuals.parquet")
+    main = pl.read_parquet(work / "aligned" / "deflection.parquet").filter("inside_tags")
+    lo, hi = main["milepost"].min(), main["milepost"].max()
+    span = res["milepost"].max() - res["milepost"].min()
+    for source, rows in res.group_by("source"):
+        run = source[0].replace("/", "__")
+        tags = pl.read_parquet(work / "validated" / f"{run}__tags.parquet")["milepost"]
+        first, last = max(lo, tags.min()), min(hi, tags.max())
+        # the pass's h rows are at the sensor, 1.22 m ahead of its axle placed between tags
+        assert rows["milepost"].min() >= first - 2.0 / M_PER_MI, source
+        assert rows["milepost"].max() <= last + 2.0 / M_PER_MI, source
+        assert rows["milepost"].max() - rows["milepost"].min() > 0.5 * span  # still most
 
 
 def test_missing_rail_profile_shows_and_adding_it_cuts_the_error(lab):

@@ -226,3 +226,27 @@ def test_cli_unknown_survey_exits_2_with_one_line(tmp_path, capsys):
     assert main(["diagnose", "NO-SUCH-SURVEY", "--warehouse", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "NO-SUCH-SURVEY" in err[0]
+
+
+def test_a_fold_that_cannot_see_a_parameter_leaves_it_at_the_baseline():
+    """A local effect whose only interval lies in a fold's test blocks: the fold's fit samples
+    see its sensitivity only in the tails. The anchor (fitted on all samples, the held-out
+    ones included) must not stand in for a fit, or the test samples would fit themselves."""
+    rng = np.random.default_rng(8)
+    n = 4000
+    J = np.zeros((n, 2))
+    J[:, 0] = rng.standard_normal(n)  # seen everywhere
+    J[1000:1040, 1] = 1.0  # seen only in rows 1000-1039 ...
+    J[1040:1100, 1] = 1e-4  # ... and faintly beyond
+    x_true = np.array([0.2, 2.0])
+    r0 = J @ x_true + 0.05 * rng.standard_normal(n)
+    anchor = np.array([0.2, 2.0])  # the all-samples fit
+    em = dg.Emulator(r0 - J @ anchor, J, anchor, np.array([-1.0, 0.0]), np.array([1.0, 5.0]),
+                     np.zeros(2))
+    fit_rows = np.ones(n, bool)
+    fit_rows[950:1045] = False  # the interval is test track of this fold
+    x = dg.fit_fold(em, np.ones(n), fit_rows)
+    assert x[1] == 0.0  # the baseline, not the anchor's 2.0
+    assert x[0] == pytest.approx(0.2, abs=0.01)  # the other parameter is still fitted
+    x_all = dg.fit_fold(em, np.ones(n), np.ones(n, bool))
+    np.testing.assert_allclose(x_all, x_true, atol=0.02)

@@ -786,3 +786,19 @@ def test_bad_arguments(out):
     with pytest.raises(SurveyError):
         synth_survey(out / "bad", km=KM, survey_id="../escape")
     assert not (out / "bad").exists()
+
+
+def test_geometry_and_sensor_read_the_rail_the_truth_car_rides():
+    """The rail level the geometry car samples (every foot) and the sensor sees is the curve
+    the truth's rides run on: the vehicle model's cubic Hermite through the 0.25 m nodes
+    (``loads.fine_track``), equal at the nodes and between them; a straight line between nodes
+    would differ from it by up to 29 % of a 1 m wave and no measurement could show it."""
+    track, _ = build_track(SEED, 1000.0, 100.0, None, {})
+    ride = ld.fine_track(track.grid.s0_m, fields.DX_M, np.exp(track.log_u), track.prof_mm,
+                         6.4e6, 1.78)  # EI and axle spacing only set KE, not the level
+    s = np.random.default_rng(2).uniform(5.0, 995.0, 4000)
+    for r in range(2):
+        level = -ride.rail_at(s, np.full(s.size, r, dtype=np.int64))[0] * 1e3  # mm, up
+        np.testing.assert_allclose(track.profile_at(s)[r], level, rtol=0, atol=1e-9)
+    nodes = track.grid.s0_m + fields.DX_M * np.arange(100, 200)
+    np.testing.assert_allclose(track.profile_at(nodes), track.prof_mm[:, 100:200], atol=1e-12)

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 ICI_LENGTHS_M = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)  # standard deviations of the Gaussian means
-ICI_GAMMA = 2.0  # interval half-width in noise standard deviations of each mean
+ICI_GAMMA = 1.5  # interval half-width in noise standard deviations of each mean (docs/vehicle.md)
 TRUNCATE = 4.0  # Gaussian kernels reach 4 standard deviations
 
 
