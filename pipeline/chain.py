@@ -823,11 +823,12 @@ COMPARE_SPACING_M = 1.0  # residuals kept about every metre of each channel
 def _within_main_tags(work: Path, milepost: np.ndarray) -> np.ndarray:
     """True at mileposts between the main run's first and last used tag.
 
-    Compared runs are compared only where both their positions and the main run's are fixed
+    Validation runs are compared only where both their positions and the main run's are fixed
     by tags on both sides: beyond a run's end tags its position is the odometer's
     extrapolation, and a slip there (0.1-0.3 m) shifts the loads of a 27 m/s ride by more
     than a kN, an error of the alignment that the model lab would otherwise read as physics
-    (a shift looks like damping's phase lag). docs/lab.md."""
+    (a shift looks like damping's phase lag). A pass's h is hardly position-sensitive and is
+    compared everywhere (docs/compare.md)."""
     span = (pl.scan_parquet(work / "aligned" / "deflection.parquet")
             .filter(pl.col("inside_tags"))
             .select(pl.col("milepost").min().alias("lo"), pl.col("milepost").max().alias("hi"))
@@ -856,11 +857,9 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
     vehicle = read_vehicle_toml(run.vehicle_toml or folder.vehicle_toml)
     odo = d["odometer_m"].to_numpy()
     s_axle = fit.s_of_odometer(odo)
-    keep = sample_every(s_axle, COMPARE_SPACING_M)
+    keep = sample_every(s_axle, COMPARE_SPACING_M)  # beyond the end tags too: h is hardly
+    d = d[keep].with_columns(s_axle_m=s_axle[keep])  # position-sensitive (docs/compare.md)
     milepost = (s_axle[keep] + sign * cfg.sensor.distance_m) / M_PER_MI
-    placed = _between_tags(fit, odo[keep]) & _within_main_tags(work, milepost)
-    keep, milepost = keep[placed], milepost[placed]
-    d = d[keep].with_columns(s_axle_m=s_axle[keep])
     forward = forward_yr(inv_model["inversion"], cfg.rail.EI_Nm2, cfg.sensor.distance_m,
                          vehicle.axle_spacing_m, inv_model.get("y_c_mm") or 5.0)
     P0 = run.nominal_wheel_kN or cfg.nominal_wheel_kN

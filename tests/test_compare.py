@@ -15,7 +15,7 @@ import pytest
 from pipeline.chain import SurveyChain
 from pipeline.stiffness.forward import forward_yr
 from pipeline.stiffness.invert import make_inversion
-from pipeline.survey import M_PER_MI, RailConfig
+from pipeline.survey import RailConfig
 from pipeline.synth import synth_survey
 from pipeline.synth.generate import LOAD_NOISE_KN
 from trackstiff.cli import main
@@ -86,21 +86,22 @@ def test_clean_survey_is_predicted_to_its_noise(lab):
 def test_compared_only_where_both_runs_are_placed_by_tags(lab):
     """Beyond a run's end tags its position is the odometer's extrapolation: an odometer slip
     there (0.1-0.3 m in the synth, as in service) moves a 27 m/s ride's loads by a kN. Every
-    compared row lies between the compared run's first and last tag and between the main
-    run's."""
+    compared wheel-load row lies between the validation run's first and last tag and between
+    the main run's; a pass's h (hardly position-sensitive) is compared beyond them too."""
     work = lab[("work", None, ())]
     res = pl.read_parquet(work / "derived" / "residuals.parquet")
     main = pl.read_parquet(work / "aligned" / "deflection.parquet").filter("inside_tags")
     lo, hi = main["milepost"].min(), main["milepost"].max()
-    span = res["milepost"].max() - res["milepost"].min()
     for source, rows in res.group_by("source"):
         run = source[0].replace("/", "__")
         tags = pl.read_parquet(work / "validated" / f"{run}__tags.parquet")["milepost"]
         first, last = max(lo, tags.min()), min(hi, tags.max())
-        # the pass's h rows are at the sensor, 1.22 m ahead of its axle placed between tags
-        assert rows["milepost"].min() >= first - 2.0 / M_PER_MI, source
-        assert rows["milepost"].max() <= last + 2.0 / M_PER_MI, source
-        assert rows["milepost"].max() - rows["milepost"].min() > 0.5 * span  # still most
+        beyond = (rows["milepost"] < first) | (rows["milepost"] > last)
+        if source[0].startswith("validation/"):
+            assert not beyond.any(), source
+            assert rows["milepost"].max() - rows["milepost"].min() > 0.5 * (last - first)
+        else:
+            assert beyond.sum() > 100, source  # the pass runs past the tags: compared there
 
 
 def test_missing_rail_profile_shows_and_adding_it_cuts_the_error(lab):
