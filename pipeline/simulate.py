@@ -73,13 +73,6 @@ def _resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
 RowsFn = Callable[[str | None, float, float], pl.DataFrame]
 BLOCK_NODES = 1 << 18  # 65.5 km of 0.25 m nodes per block: a block's arrays are a few MB
 MARGIN_M = 50.0  # rows fetched beyond a block, so dropouts bridge across its edges
-# KE the track is laid with, at most / least: the two-wheel Winkler KE of the inversion
-# table's moduli (0.3-2000 MPa, 159 kN on 60 kg rail: 1.1-1437 kN/mm). Beyond them the
-# inversion extrapolates (quality below_range/above_range): a yr near zero (noise, or an
-# effect's correction larger than the deflection) reads as 10^5 kN/mm, which no track is and
-# which makes the ride's contact so stiff that it steps 100 times finer.
-TRACK_KE_RANGE_KN_PER_MM = (1.0, 1500.0)
-NOISE_BIN_NODES = 512  # the KE noise level is measured on every 128 m of the grid
 
 
 def build_track(stiffness: pl.DataFrame, geometry: pl.DataFrame | None, layout: Layout,
@@ -208,13 +201,13 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
                 denoise: bool = True) -> None:
     """KE left/right (denoised, smoothed) and profile left/right into ``arrays``
     (4 x grid.n), a block of nodes at a time. The samples' KE, clipped to
-    ``TRACK_KE_RANGE_KN_PER_MM``, is denoised as a compliance by the ICI rule
-    (``pipeline.stiffness.denoise``; its noise level measured on each ``NOISE_BIN_NODES``
-    nodes of the grid) and then smoothed over ``smooth_m`` as physics.md asks. Both
-    kernels reach ``halo`` nodes: each block is computed over its nodes plus a halo each side
-    (reflecting only at the track's own ends), so a block's values equal a whole-track
-    computation's."""
-    from pipeline.stiffness.denoise import binned_noise_sd, ici_smooth, reach_nodes
+    ``denoise.TRACK_KE_RANGE_KN_PER_MM``, is denoised as a compliance by the ICI rule
+    (``pipeline.stiffness.denoise.track_KE``; its noise level measured on each
+    ``NOISE_BIN_NODES`` nodes of the grid) and then smoothed over ``smooth_m`` as physics.md
+    asks. Both kernels reach ``halo`` nodes: each block is computed over its nodes plus a
+    halo each side (reflecting only at the track's own ends), so a block's values equal a
+    whole-track computation's."""
+    from pipeline.stiffness.denoise import NOISE_BIN_NODES, reach_nodes, track_KE
 
     sigma = 0.5 * smooth_m / dx_m
     halo = int(4.0 * sigma + 0.5) + 2  # gaussian_filter1d's radius at truncate=4, and spare
@@ -228,10 +221,7 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
             h1 = min(grid.n, -(-h1 // NOISE_BIN_NODES) * NOISE_BIN_NODES)
         x = grid.x(h0, h1)
         for k, rail in enumerate(("L", "R")):
-            raw = _raw_KE(rows, rail, x)
-            if denoise:
-                c = 1.0 / raw
-                raw = 1.0 / ici_smooth(c, dx_m, binned_noise_sd(c, NOISE_BIN_NODES))
+            raw = track_KE(_raw_KE(rows, rail, x), dx_m, denoise)
             ke = smooth_stiffness(raw, dx_m, smooth_m)[b0 - h0: b1 - h0]
             if not (np.isfinite(ke).all() and (ke > 0).all()):
                 raise ValueError(f"rail {rail}: no positive KE to lay the track with")
@@ -249,11 +239,10 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
 
 def _raw_KE(rows: RowsFn, rail: str, x: np.ndarray) -> np.ndarray:
     """The samples' KE (kN/mm) of ``rail`` at the grid positions ``x`` (linear between
-    samples, dropouts bridged), clipped to ``TRACK_KE_RANGE_KN_PER_MM``."""
+    samples, dropouts bridged)."""
     part = _bracketing_rows(rows, rail, x[0], x[-1], "KE_kN_per_mm")
-    raw = _resample(part["chainage_m"].to_numpy(),
-                    part["KE_kN_per_mm"].to_numpy().astype(float), x)
-    return np.clip(raw, *TRACK_KE_RANGE_KN_PER_MM)
+    return _resample(part["chainage_m"].to_numpy(),
+                     part["KE_kN_per_mm"].to_numpy().astype(float), x)
 
 
 def _bracketing_rows(rows: RowsFn, rail: str | None, lo: float, hi: float,

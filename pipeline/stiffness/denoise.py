@@ -22,6 +22,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+# KE a ride's track is laid with, at most / least: the two-wheel Winkler KE of the inversion
+# table's moduli (0.3-2000 MPa, 159 kN on 60 kg rail: 1.1-1437 kN/mm). Beyond them the
+# inversion extrapolates (quality below_range/above_range): a yr near zero (noise, or an
+# effect's correction larger than the deflection) reads as 10^5 kN/mm, which no track is and
+# which makes the ride's contact so stiff that it steps 100 times finer.
+TRACK_KE_RANGE_KN_PER_MM = (1.0, 1500.0)
+NOISE_BIN_NODES = 512  # the noise level is measured on every 512 nodes (128 m at 0.25 m)
 ICI_LENGTHS_M = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)  # standard deviations of the Gaussian means
 ICI_GAMMA = 1.5  # interval half-width in noise standard deviations of each mean (docs/vehicle.md)
 TRUNCATE = 4.0  # Gaussian kernels reach 4 standard deviations
@@ -91,3 +98,17 @@ def ici_smooth(values: np.ndarray, dx_m: float, sigma: float | np.ndarray,
         alive &= lo <= hi
         out = np.where(alive, mean, out)
     return out
+
+
+def track_KE(KE_kN_per_mm: np.ndarray, dx_m: float, denoise: bool = True) -> np.ndarray:
+    """A rail's sampled KE (kN/mm) on a track grid of ``dx_m`` m, made ready for a ride (the
+    1 m smoothing of physics.md still to come): clipped to ``TRACK_KE_RANGE_KN_PER_MM`` and,
+    with ``denoise``, its compliance smoothed by :func:`ici_smooth` at the noise level of each
+    ``NOISE_BIN_NODES`` nodes. Bins start at the array's first node: callers that prepare a
+    stretch of a longer grid start it on a bin boundary of that grid, with
+    :func:`reach_nodes` of margin, so that every stretch sees the whole grid's values."""
+    ke = np.clip(np.asarray(KE_kN_per_mm, dtype=np.float64), *TRACK_KE_RANGE_KN_PER_MM)
+    if not denoise:
+        return ke
+    c = 1.0 / ke
+    return 1.0 / ici_smooth(c, dx_m, binned_noise_sd(c, NOISE_BIN_NODES))

@@ -38,6 +38,7 @@ import numpy as np
 
 from pipeline.errors import SurveyError, TrackstiffError
 from pipeline.stiffness import cubic, winkler
+from pipeline.stiffness.denoise import track_KE
 from pipeline.vehicle.model import (
     BASELINE_LAWS,
     CONTACT_LAWS,
@@ -220,12 +221,14 @@ def cubic_laws(
     base_laws: ForceLaws = BASELINE_LAWS,
     smooth_m: float = SMOOTH_M,
     curve: WheelCurve | None = None,
+    denoise: bool = True,
 ) -> tuple[Track, ForceLaws]:
     """Track and laws for the cubic foundation at moduli ``u1`` (MPa, per rail, on the track's
     grid; scalars broadcast) and ``y_c_mm`` (``curve``: a prebuilt ``wheel_curve``).
 
-    ``KE(x)`` becomes the Winkler two-wheel stiffness of ``u1(x)``, smoothed over ``smooth_m``
-    (``smooth_stiffness``, as the baseline's ``KE``); the law's row coordinate is that of the
+    ``KE(x)`` becomes the Winkler two-wheel stiffness of ``u1(x)``, clipped and denoised
+    (``pipeline.stiffness.denoise.track_KE``, ``denoise``) and smoothed over ``smooth_m``
+    (``smooth_stiffness``), as the baseline's track is laid; the law's row coordinate is that of the
     modulus whose Winkler stiffness is the smoothed ``KE``, so at every node the law is the
     two-wheel curve of one uniform modulus. Profiles are kept.
     """
@@ -237,7 +240,10 @@ def cubic_laws(
     wc = wheel_curve(y_c_mm, EI_Nm2, axle_spacing_m) if curve is None else curve
     if (wc.EI_Nm2, wc.axle_spacing_m) != (float(EI_Nm2), float(axle_spacing_m)):
         raise ValueError("the curve table was built for another rail or axle spacing")
-    KE = smooth_stiffness(_KE_lin(u, EI_Nm2, axle_spacing_m), track.dx_m, smooth_m)
+    # clipped and denoised as the baseline's track (write_track), then smoothed as it
+    KE = np.stack([track_KE(k, track.dx_m, denoise)
+                   for k in _KE_lin(u, EI_Nm2, axle_spacing_m)])
+    KE = smooth_stiffness(KE, track.dx_m, smooth_m)
     # modulus of each smoothed KE: invert the monotone KE_lin(u) on the table rows' ln u
     lnu = np.linspace(wc.ln_u0 - 2.0, wc.ln_u0 + wc.dln_u * (wc.curve.n_rows - 1) + 2.0, 8193)
     lnKE = np.log(_KE_lin(np.exp(lnu), EI_Nm2, axle_spacing_m))
