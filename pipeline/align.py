@@ -205,10 +205,63 @@ def fit_tags(
 # ---------------------------------------------------------------- rail profile
 
 PROFILE_GAP_M = 1.0  # a longer gap between geometry samples is bridged by a straight line
+PROFILE_GCV_SAMPLES = 1 << 16  # the profile's smoothing is chosen on its first 20 km
+
+
+def _reinsch_gain(n: int, cutoff: float) -> np.ndarray:
+    """Gain over the rfft frequencies of ``n`` uniform samples of the cubic smoothing spline
+    (Reinsch's smoother on uniform knots) whose gain is 1/2 at ``cutoff`` (rad per sample):
+    ``1 / (1 + (q(w) / q(cutoff)))`` with ``q(w) = (2 - 2 cos w)^2 / (4 + 2 cos w)``."""
+    w = 2.0 * np.pi * np.fft.rfftfreq(n)
+    q = lambda v: (2.0 - 2.0 * np.cos(v)) ** 2 / (4.0 + 2.0 * np.cos(v))  # noqa: E731
+    return 1.0 / (1.0 + q(w) / q(cutoff))
+
+
+def profile_smoothing(profile_mm: np.ndarray) -> float | None:
+    """The cubic smoothing spline's cutoff (rad per sample; None: no smoothing) for a
+    geometry car's profile samples, chosen by generalised cross-validation (Craven and Wahba
+    1979) on up to ``PROFILE_GCV_SAMPLES`` of them taken as uniform.
+
+    A geometry car's profile carries its own measurement noise (the outside example's: about
+    0.06-0.09 mm a sample, flat up to the 0.61 m Nyquist wavelength), which an interpolating
+    spline hands to the ride as rail roughness; GCV picks the smoothing that best predicts
+    each sample from the others. Where the best is the lightest tried (noise-free samples,
+    as the project's synth writes) the samples are interpolated."""
+    y = np.asarray(profile_mm, dtype=float)
+    y = y[np.isfinite(y)][:PROFILE_GCV_SAMPLES]
+    if y.size < 64:
+        return None
+    n = y.size
+    Y = np.fft.rfft(y - y.mean())
+    mult = np.full(Y.size, 2.0)  # one-sided spectrum: count both signs but DC / Nyquist
+    mult[0] = 1.0
+    if n % 2 == 0:
+        mult[-1] = 1.0
+    cutoffs = np.pi * np.geomspace(1.0, 0.02, 60)  # half gain at 2 to 100 samples a wave
+    scores = []
+    for c in cutoffs:
+        H = _reinsch_gain(n, c)
+        rss = np.sum(mult * np.abs((1.0 - H) * Y) ** 2) / n
+        trace = np.sum(mult * H)
+        scores.append(n * rss / (n - trace) ** 2)
+    best = int(np.argmin(scores))
+    return None if best == 0 else float(cutoffs[best])
+
+
+def smooth_profile(profile_mm: np.ndarray, cutoff: float | None) -> np.ndarray:
+    """The samples (taken as uniform, mm) through :func:`profile_smoothing`'s smoother:
+    zero-phase, by FFT over the samples reflected at both ends; ``None``: unchanged."""
+    y = np.asarray(profile_mm, dtype=float)
+    if cutoff is None or y.size < 4:
+        return y.copy()
+    pad = min(y.size - 1, 256)
+    ext = np.concatenate([y[pad:0:-1], y, y[-2:-pad - 2:-1]])
+    out = np.fft.irfft(np.fft.rfft(ext) * _reinsch_gain(ext.size, cutoff), n=ext.size)
+    return out[pad:pad + y.size]
 
 
 def profile_at(x_m: np.ndarray, profile_mm: np.ndarray, at_m: np.ndarray,
-               gap_m: float = PROFILE_GAP_M) -> np.ndarray:
+               gap_m: float = PROFILE_GAP_M, cutoff: float | None = None) -> np.ndarray:
     """The unloaded rail level (mm) at positions ``at_m`` (m) from the geometry car's samples
     ``profile_mm`` at ``x_m`` (m, any order; NaNs skipped).
 
@@ -222,6 +275,8 @@ def profile_at(x_m: np.ndarray, profile_mm: np.ndarray, at_m: np.ndarray,
     samples, the level is a straight line / the end value, as before. The spline's end
     conditions reach about 0.27 times less per sample inwards: callers that interpolate a
     stretch give it at least 20 samples beyond each end to equal a whole-run spline.
+    ``cutoff`` (:func:`profile_smoothing`): the samples are first smoothed by the cubic
+    smoothing spline's filter (the geometry car's noise); None interpolates them.
     """
     from scipy.interpolate import CubicSpline
 
@@ -235,6 +290,7 @@ def profile_at(x_m: np.ndarray, profile_mm: np.ndarray, at_m: np.ndarray,
         y = y[first]
     if x.size < 4:
         return np.interp(at, x, y) if x.size else np.zeros_like(at)
+    y = smooth_profile(y, cutoff)
     out = CubicSpline(x, y, bc_type="not-a-knot", extrapolate=False)(at)
     k = np.clip(np.searchsorted(x, at), 1, x.size - 1)
     linear = (at < x[0]) | (at > x[-1]) | (x[k] - x[k - 1] > gap_m)

@@ -26,7 +26,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.align import profile_at
+from pipeline.align import FT_M, PROFILE_GCV_SAMPLES, profile_at, profile_smoothing
 from pipeline.survey import M_PER_MI
 from pipeline.vehicle.integrate import LOWPASS_HZ, plan_chunks, run_batch
 from pipeline.vehicle.model import (
@@ -213,6 +213,12 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
     halo = int(4.0 * sigma + 0.5) + 2  # gaussian_filter1d's radius at truncate=4, and spare
     if denoise:
         halo += reach_nodes(dx_m)
+    cutoff = {}  # the geometry car's noise: the profile's smoothing, chosen on its first 20 km
+    if has_geometry:
+        head = rows(None, grid.x0_m, grid.x0_m + PROFILE_GCV_SAMPLES * FT_M)
+        cutoff = {side: profile_smoothing(head.sort("chainage_m")[f"profile_{side}_mm"]
+                                          .cast(pl.Float64).to_numpy())
+                  for side in ("left", "right")}
     for b0 in range(0, grid.n, block_nodes):
         b1 = min(grid.n, b0 + block_nodes)
         h0, h1 = max(0, b0 - halo), min(grid.n, b1 + halo)
@@ -234,7 +240,7 @@ def _fill_track(arrays: list[np.ndarray], grid: _Grid, rows: RowsFn, has_geometr
             part = _bracketing_rows(rows, None, xb[0], xb[-1], f"profile_{side}_mm")
             arrays[k][b0:b1] = profile_at(part["chainage_m"].to_numpy(),
                                           part[f"profile_{side}_mm"].to_numpy().astype(float),
-                                          xb)
+                                          xb, cutoff=cutoff[side])
 
 
 def _raw_KE(rows: RowsFn, rail: str, x: np.ndarray) -> np.ndarray:

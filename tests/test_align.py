@@ -268,3 +268,29 @@ def test_profile_spline_keeps_short_waves_and_bridges_gaps_straight():
     shuffled = np.concatenate([x[order], x[:5]]), np.concatenate([y[order], y[:5]])
     np.testing.assert_allclose(align.profile_at(*shuffled, grid), align.profile_at(x, y, grid),
                                rtol=1e-12, atol=1e-12, equal_nan=True)
+
+
+def test_profile_smoothing_follows_the_geometry_cars_noise():
+    """Noise-free samples are interpolated (GCV's best is the lightest smoothing); with
+    0.08 mm of white noise a sample (the outside example's geometry carries 0.06-0.09 mm)
+    GCV smooths, and the level read between samples is nearer the true curve than the
+    interpolating spline's. A stretch smoothed with 50 m of margin equals the whole run."""
+    rng = np.random.default_rng(4)
+    x = np.arange(0.0, 6000.0, align.FT_M)
+    # a profile like physics.md's band: 1-70 m waves, amplitude falling with wavenumber
+    waves = np.geomspace(1.0, 70.0, 40)
+    truth = lambda s: sum(0.02 * w * np.sin(2 * np.pi * s / w + k)  # noqa: E731
+                          for k, w in enumerate(waves))
+    clean = truth(x)
+    assert align.profile_smoothing(clean) is None
+    noisy = clean + 0.08 * rng.standard_normal(x.size)
+    cutoff = align.profile_smoothing(noisy)
+    assert cutoff is not None
+    at = np.arange(100.0, 5900.0, 0.25)
+    err_smooth = np.sqrt(np.mean((align.profile_at(x, noisy, at, cutoff=cutoff) - truth(at)) ** 2))
+    err_interp = np.sqrt(np.mean((align.profile_at(x, noisy, at) - truth(at)) ** 2))
+    assert err_smooth < 0.8 * err_interp, (err_smooth, err_interp)
+    part = (x > 2000.0 - 50.0) & (x < 3000.0 + 50.0)
+    inner = np.arange(2000.0, 3000.0, 0.25)
+    np.testing.assert_allclose(align.profile_at(x[part], noisy[part], inner, cutoff=cutoff),
+                               align.profile_at(x, noisy, inner, cutoff=cutoff), atol=1e-9)

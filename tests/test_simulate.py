@@ -59,7 +59,10 @@ def test_model_predicts_the_instrumented_car(example_run, example_dir):
         measured = lowpass_25hz(wl[f"Q_{name}_kN"].to_numpy(), dt)[keep]
         predicted = np.interp(x[keep], out["x_m"], out["Q_N"][i] / 1e3)
         rmse = float(np.sqrt(np.mean((measured - predicted) ** 2)))
-        assert rmse < 2.0 and rmse < 0.2 * measured.std(), (name, rmse)
+        # 0.96-1.00 kN against 8.8-11.4 kN of signal (1.05-1.10 before the denoised KE and
+        # the GCV-smoothed profile: the outside generator's geometry carries ~0.06 mm of
+        # noise a sample, which an interpolating spline handed to the ride: 1.10-1.15)
+        assert rmse < 1.05 and rmse < 0.1 * measured.std(), (name, rmse)
 
 
 def test_void_effect_changes_wheel_loads_only_at_its_interval(tmp_path):

@@ -48,12 +48,13 @@ class RailProfile(Effect):
     description = "remove the unloaded rail profile seen by the sensor (needs geometry)"
 
     def adjust_yr_mm(self, ctx: Any, rail: str, yr_mm: np.ndarray) -> np.ndarray:
-        from pipeline.align import profile_at
+        from pipeline.align import profile_at, profile_smoothing
 
         s_geo, p = ctx.profile(rail)
         s1 = ctx.s_axle_m
         d_m, a_m, sign = ctx.distance_m, ctx.axle_spacing_m, ctx.sign
-        p1, ps, p2 = profile_at(s_geo, p, np.stack([s1, s1 + sign * d_m, s1 - sign * a_m]))
+        at = np.stack([s1, s1 + sign * d_m, s1 - sign * a_m])
+        p1, ps, p2 = profile_at(s_geo, p, at, cutoff=profile_smoothing(p))
         return yr_mm - (ps - p1 - (d_m / a_m) * (p1 - p2))
 
 
