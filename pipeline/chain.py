@@ -1742,21 +1742,39 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
                     t = fine if isinstance(fine, _Tried) else t
                 return _diag_confirm(t, evaluate, zc, inv_sigma, v, folds, workers)
 
-            with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-                sure = list(pool.map(confirm, passers))
-            for t, c in zip(passers, sure, strict=True):
+            # largest screened reduction first; once a confirmed passer explains more than
+            # the next one's screen says it could, the rest wait for the next step (where
+            # they are tried again on the improved model): model runs only for what can win
+            swap: dict[int, _Tried] = {}
+            deferred: set[int] = set()
+            best = None
+            for i, t in enumerate(sorted(passers, key=lambda t: -t.held.reduction_pct)):
+                if best is not None and t.held.reduction_pct <= best:
+                    deferred = {id(u) for u in sorted(
+                        passers, key=lambda t: -t.held.reduction_pct)[i:]}
+                    break
+                c = confirm(t)
                 if isinstance(c, str):
                     t.note = c
-                else:
-                    n_eval += c.evaluations - t.evaluations
-            swap = {id(t): c for t, c in zip(passers, sure, strict=True) if isinstance(c, _Tried)}
+                    continue
+                n_eval += c.evaluations - t.evaluations
+                swap[id(t)] = c
+                now = _diag_judge([swap.get(id(u), u) for u in tried], threshold_pct, alpha,
+                                  v, z, groups, folds, n_boot, seed, local=local)
+                if any(j["tried"] is c and j["pass"] for j in now):
+                    best = max(best if best is not None else -np.inf, c.held.reduction_pct)
             tried = [swap.get(id(t), t) for t in tried]
+            deferred_ids = deferred
+        else:
+            deferred_ids = set()
         judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed,
                              local=local)
         for j in judged:
             if j["pass"] and not j["tried"].confirmed:
                 j["pass"] = False
-                j["why"].append("could not be confirmed by model runs")
+                j["why"].append(
+                    "not confirmed: a larger effect was added first in this step"
+                    if id(j["tried"]) in deferred_ids else "could not be confirmed by model runs")
         step_rows = [_diag_row(j, step, threshold_pct, base, inv_sigma, z) for j in judged]
         step_rows += [{**_unavailable_row(c, step, threshold_pct, []), "note": why}
                       for c, why in zip(usable, outcome, strict=True) if isinstance(why, str)]
