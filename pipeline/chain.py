@@ -511,7 +511,9 @@ class InversionContext:
         return self.deflection["s_axle_m"].to_numpy()
 
     def profile(self, rail: str) -> tuple[np.ndarray, np.ndarray]:
-        """Aligned unloaded-rail profile of one rail: positions (m) and level (mm, up)."""
+        """Aligned unloaded-rail profile of one rail: positions (m) and level (mm, up), the
+        samples through the geometry car's noise filter (``align.profile_smoothing``; none
+        on noise-free samples), computed once per context."""
         if not self.has_geometry:
             raise SurveyError(self.work, "this effect needs a geometry run (geometry/)")
         if self.profiles is not None and rail in self.profiles:
@@ -521,7 +523,9 @@ class InversionContext:
                               columns=["milepost", name]).sort("milepost")
         geo = geo.filter(pl.col(name).is_not_null() & pl.col(name).is_not_nan())
         # the samples only: interpolating across a gap bridges it with a straight line
-        out = geo["milepost"].to_numpy() * M_PER_MI, geo[name].cast(pl.Float64).to_numpy()
+        level = geo[name].cast(pl.Float64).to_numpy()
+        out = (geo["milepost"].to_numpy() * M_PER_MI,
+               align.smooth_profile(level, align.profile_smoothing(level)))
         if self.profiles is not None:
             self.profiles[rail] = out
         return out
@@ -1748,10 +1752,10 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
             swap: dict[int, _Tried] = {}
             deferred: set[int] = set()
             best = None
-            for i, t in enumerate(sorted(passers, key=lambda t: -t.held.reduction_pct)):
+            ordered = sorted(passers, key=lambda t: -t.held.reduction_pct)
+            for i, t in enumerate(ordered):
                 if best is not None and t.held.reduction_pct <= best:
-                    deferred = {id(u) for u in sorted(
-                        passers, key=lambda t: -t.held.reduction_pct)[i:]}
+                    deferred = {id(u) for u in ordered[i:]}
                     break
                 c = confirm(t)
                 if isinstance(c, str):

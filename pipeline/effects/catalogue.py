@@ -48,13 +48,12 @@ class RailProfile(Effect):
     description = "remove the unloaded rail profile seen by the sensor (needs geometry)"
 
     def adjust_yr_mm(self, ctx: Any, rail: str, yr_mm: np.ndarray) -> np.ndarray:
-        from pipeline.align import profile_at, profile_smoothing
+        from pipeline.align import profile_at
 
-        s_geo, p = ctx.profile(rail)
+        s_geo, p = ctx.profile(rail)  # already through the geometry car's noise filter
         s1 = ctx.s_axle_m
         d_m, a_m, sign = ctx.distance_m, ctx.axle_spacing_m, ctx.sign
-        at = np.stack([s1, s1 + sign * d_m, s1 - sign * a_m])
-        p1, ps, p2 = profile_at(s_geo, p, at, cutoff=profile_smoothing(p))
+        p1, ps, p2 = profile_at(s_geo, p, np.stack([s1, s1 + sign * d_m, s1 - sign * a_m]))
         return yr_mm - (ps - p1 - (d_m / a_m) * (p1 - p2))
 
 
