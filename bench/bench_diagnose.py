@@ -1,16 +1,28 @@
-"""Benchmark of ``trackstiff diagnose``: the confusion matrix over hidden effects and clean
-seeds, the error staircase, and timings. Prints Markdown (date, machine).
+"""Benchmark of ``trackstiff diagnose`` on unlabelled surveys: no load channels in any
+deflection log, no void intervals in any survey.toml, the noise what it is. Prints Markdown
+(date, machine); every case is appended to ``OUT/results.jsonl`` as it finishes.
 
-    .venv/bin/python bench/bench_diagnose.py [--km 4] [--out /tmp/bench_diagnose]
-        [--only cubic_foundation,void] [--clean 10] [--timing-km 12] [--no-matrix]
-        [--fake-voids 10] [--timing-hidden friction_wedge,void,rail_profile]
+    .venv/bin/python bench/bench_diagnose.py [--out /tmp/bench_lab] [--km 4]
+        [--parts matrix,clean,outside,pairs,timing] [--clean 10] [--per 3]
+        [--timing-km 12] [--naive OLD_CHECKOUT] [--report-only]
 
-Each case: a synthetic survey (``pipeline.synth``, validation run and extra pass, seeded
-parameters spread over their ranges), the chain (ingest, align, invert, track, compare), then
-``chain.diagnose_step``. Targets (docs/lab.md): each hidden effect named ``missing`` and first in
->= 17 of 18 cases; once added, the held-out RMSE of the channels it touches falls >= 50 % or to
-within 1.25x the measured noise floor; at most one ``missing`` over the 10 clean seeds; 12 km
-diagnosed in <= 120 s. Slow (tens of minutes): not in CI.
+Parts (docs/lab.md "Bench results", issue targets in brackets):
+
+* ``matrix``: each catalogue effect hidden with 3 seeds over its range [>= 17 of 18 named
+  ``missing`` first; void intervals > 2 m located within 2 m >= 80 %; dynamic_load found
+  without channels >= 2 of 3];
+* ``clean``: 10 clean seeds at each noise: 0.08, 0.15, 0.30 mm white and 0.15 mm AR(1) 0.6
+  per sample [<= 1 false call in 10 at each];
+* ``outside``: effects the catalogue lacks (sensor_drift, wheel_flat) [never given a
+  catalogue name; reported as unexplained structure, with where and what, whenever the
+  residual is above 1.25x its floor];
+* ``pairs``: two effects hidden at once [both found in >= 5 of 6];
+* ``timing``: diagnose on a 12 km survey (dynamic_load hidden, so the fixed point runs, and
+  void hidden, so the search runs) [<= 120 s].
+
+``--naive OLD``: the same surveys diagnosed by the lab as it was before issue 11 (a checkout
+of that commit at ``OLD``, run in a subprocess on its own work folders), the side channels it
+needs absent as they are here. Slow (about an hour): not in CI.
 """
 
 from __future__ import annotations
@@ -20,8 +32,8 @@ import datetime as dt
 import json
 import os
 import platform
-import re
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,302 +41,310 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
 from _machine import cpu_name  # noqa: E402  (bench/_machine.py)
 
 from pipeline import chain  # noqa: E402
+from pipeline.survey import M_PER_MI  # noqa: E402
 from pipeline.synth import synth_survey  # noqa: E402
 
-# hidden effect -> three parameter sets over its range (synth names), and survey options
+# hidden effect -> three parameter sets over its range (synth names)
 CASES: dict[str, list[dict]] = {
     "rail_profile": [{}, {}, {}],
     "dynamic_load": [{}, {}, {}],
     "cubic_foundation": [{"y_c": 3.0}, {"y_c": 5.0}, {"y_c": 8.0}],
     "void": [{"g": 0.8}, {"g": 1.5}, {"g": 3.0}],
-    # the synth's default draw (c_t0 = the car's 6e4 N s/m, n 0.5-1.5) moves the 25 Hz wheel
-    # loads by 0.01-0.03 kN RMS, far under their 0.6 kN noise floor: no measurement here can
-    # see it. These cover the upper half of c_t0's range instead (docs/lab.md).
+    # the synth's default c_t0 (the car's 6e4 N s/m) moves the 25 Hz loads by 0.01-0.03 kN
+    # RMS, far under their floor: the upper half of c_t0's range instead (docs/lab.md)
     "track_damping": [{"c_t0": 1.5e5, "n": 0.5}, {"c_t0": 3e5, "n": 1.0},
                       {"c_t0": 6e5, "n": 1.5}],
     "friction_wedge": [{"mu_w": 0.05, "c_s": 0.0}, {"mu_w": 0.10, "c_s": 6e3},
                        {"mu_w": 0.15, "c_s": 1.2e4}],
 }
-LOAD_CHANNELS = {"dynamic_load", "rail_profile", None}  # the main run logs its loads (a ride each)
-# the channels each effect changes: with load channels on, rail_profile and dynamic_load move
-# the main run's loads (and the stiffness every ride uses) as well as the passes' h
-TOUCHES = {"rail_profile": ("h", "Q"), "dynamic_load": ("h", "Q"), "cubic_foundation": ("h", "Q"),
-           "void": ("h", "Q"), "track_damping": ("Q",), "friction_wedge": ("Q",)}
+NOISES = {"white 0.08 mm": (0.08, 0.0), "white 0.15 mm": (0.15, 0.0),
+          "white 0.30 mm": (0.30, 0.0), "AR(1) 0.6, 0.15 mm": (0.15, 0.6)}
+OUTSIDE = ("sensor_drift", "wheel_flat")
+PAIRS = (("rail_profile", "void"), ("cubic_foundation", "friction_wedge"),
+         ("rail_profile", "cubic_foundation"), ("dynamic_load", "track_damping"),
+         ("void", "friction_wedge"), ("rail_profile", "dynamic_load"))
+PAIR_PARAMS = {"void": {"g": 2.0}, "cubic_foundation": {"y_c": 4.0},
+               "friction_wedge": {"mu_w": 0.1, "c_s": 6e3},
+               "track_damping": {"c_t0": 4e5, "n": 1.0}}
+LOCATED_M = 2.0  # a true void interval is located when both ends are within this
 
 
 def machine() -> str:
-    cpu = cpu_name()
-    return f"{platform.node()}, {os.cpu_count()} cores, {cpu}, Python {platform.python_version()}"
+    return (f"{platform.node()}, {os.cpu_count()} cores, {cpu_name()}, "
+            f"Python {platform.python_version()}")
 
 
-# survey.toml's [trackstiff.void] table: its header and every line up to the next header
-VOID_SECTION = re.compile(r"\n\[trackstiff\.void\]\n(?:(?!\[)[^\n]*(?:\n|$))*")
+def make_survey(out: Path, name: str, hidden, params, seed: int, km: float,
+                noise_mm: float = 0.15, noise_ar1: float = 0.0) -> Path:
+    """A synthetic survey with a validation run and a lighter pass, no load channels; the
+    noise model given (the synth's ``noise_ar1`` where coloured)."""
+    kw = {"noise_mm": noise_mm}
+    if noise_ar1:
+        kw["noise_ar1"] = noise_ar1
+    hp = params
+    if isinstance(hidden, (list, tuple)):
+        hp = {h: dict(params.get(h, {})) for h in hidden}
+    return synth_survey(out / "in", km=km, seed=seed, hidden=hidden, hidden_params=hp or None,
+                        validation=True, load_channels=False, survey_id=name, overwrite=True,
+                        **kw)
 
 
-def void_intervals_to_toml(root: Path, truth: dict) -> None:
-    """Give the survey its void intervals (the stretches a user suspects of hanging ties):
-    ``[trackstiff.void] intervals`` from the truth, gaps left to the fit."""
-    iv = truth["hidden_effect"]["params"].get("intervals") or []
-    rows = [[round(f["milepost_start"], 6), round(f["milepost_end"], 6)] for f in iv]
-    text = (root / "survey.toml").read_text()
-    text = VOID_SECTION.sub("", text)
-    text += "\n[trackstiff.void]\nintervals = " + json.dumps(rows) + "\n"
-    (root / "survey.toml").write_text(text)
-
-
-def run_case(out: Path, hidden: str | None, params: dict, seed: int, km: float,
-             reuse: bool = False) -> dict:
-    t0 = time.perf_counter()
-    root = out / "in" / f"SYN-{seed}-{hidden or 'clean'}"
-    work = out / "work" / root.name
-    again = reuse and (work / "compare.json").exists()
-    if not again:
-        root = synth_survey(out / "in", km=km, seed=seed, hidden=hidden,
-                            hidden_params=params or None, validation=True,
-                            load_channels=hidden in LOAD_CHANNELS, overwrite=True)
-        truth = json.loads((out / "in" / f"{root.name}.truth.json").read_text())
-        if hidden == "void":
-            void_intervals_to_toml(root, truth)
-    t_synth = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    opts = chain.ChainOptions()
-    if not again:  # the surveys and their compares of an earlier run (the model runs of
-        shutil.rmtree(work, ignore_errors=True)  # the diagnosis are cached there too)
-        chain.ingest_step(root, work)
-        chain.align_step(root, work)
-        chain.invert_step(root, work, opts)
-        chain.simulate_prepare_step(root, work, opts)
-        chain.compare_step(root, work, opts)
-    t_chain = time.perf_counter() - t1
-    t2 = time.perf_counter()
-    s = chain.diagnose_step(root, work, opts)
-    t_diag = time.perf_counter() - t2
-    missing = [m.split(":")[0] for m in s["missing"]]
-    row = next((r for r in s["rows"] if r["effect"] == hidden), None)
-    floors = {u: float(np.mean([n["noise_floor"] for n in s["noise_floor"] if n["unit"] == u]))
-              for u in ("mm", "kN")}
-    falls = error_falls(hidden, row, floors)
-    return {"hidden": hidden, "params": params, "seed": seed, "missing": missing,
-            "first": missing[0] if missing else None, "row": row, "falls": falls,
-            "floors": floors, "t_synth": t_synth, "t_chain": t_chain, "t_diag": t_diag,
-            "evaluations": s["evaluations"], "structure": list(s["unexplained_structure"]),
-            "verdicts": {r["effect"]: r["verdict"] for r in s["rows"]}}
-
-
-def error_falls(hidden: str | None, row: dict | None, floors: dict) -> bool | None:
-    """The issue's second target for a found effect: the held-out RMSE of every channel kind
-    it touches (TOUCHES) falls by half or to within 1.25x the measured floor (mm, kN)."""
-    if not (hidden and row and row["verdict"] == "missing"):
-        return None
-    ok = []
-    for kind in TOUCHES[hidden]:
-        unit = "mm" if kind == "h" else "kN"
-        b = row[f"heldout_rmse_before_{kind}_{unit}"]
-        a = row[f"heldout_rmse_after_{kind}_{unit}"]
-        if b is not None:
-            ok.append(a <= 0.5 * b or a <= 1.25 * floors[unit])
-    return all(ok) if ok else None
-
-
-def _fmt(v, nd=2) -> str:
-    return "-" if v is None else f"{v:.{nd}f}"
-
-
-def report(results: list[dict], timing: list[dict], km: float) -> str:
-    lines = [f"# bench_diagnose ({dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC)", "",
-             f"Machine: {machine()}", "", f"Surveys of {km:g} km, validation run and extra pass "
-             "each (load channels on for clean, rail_profile and dynamic_load).", ""]
-    effects = list(CASES)
-    lines += ["## Confusion (rows: hidden; columns: first effect called missing)", "",
-              "| hidden \\ first | " + " | ".join(effects) + " | none | first correct | "
-              "error falls |", "|---" * (len(effects) + 4) + "|"]
-    total_ok = 0
-    for hidden in [*effects, None]:
-        rs = [r for r in results if r["hidden"] == hidden]
-        if not rs:
-            continue
-        counts = [sum(r["first"] == e for r in rs) for e in effects]
-        none = sum(r["first"] is None for r in rs)
-        ok = sum(r["first"] == hidden for r in rs) if hidden else none
-        total_ok += ok if hidden else 0
-        falls = sum(bool(error_falls(r["hidden"], r["row"], r["floors"])) for r in rs)
-        lines.append(f"| {hidden or 'clean'} | " + " | ".join(map(str, counts))
-                     + f" | {none} | {ok}/{len(rs)} | {falls if hidden else '-'} |")
-    n_hidden = sum(r["hidden"] is not None for r in results)
-    n_clean_missing = sum(len(r["missing"]) for r in results if r["hidden"] is None)
-    lines += ["", f"Hidden named missing and first: {total_ok}/{n_hidden}; `missing` calls over "
-              f"the clean seeds: {n_clean_missing}.", "",
-              "## Cases", "",
-              "| hidden | params | seed | missing (order) | reduction % | CI low % | "
-              "h before/after mm | Q before/after kN | floor h mm / Q kN | evals | diagnose s |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in results:
-        row = r["row"] or {}
-        lines.append(
-            f"| {r['hidden'] or 'clean'} | {json.dumps(r['params'])} | {r['seed']} | "
-            f"{', '.join(r['missing']) or '-'} | {_fmt(row.get('reduction_pct'), 1)} | "
-            f"{_fmt(row.get('ci_low_pct'), 1)} | "
-            f"{_fmt(row.get('heldout_rmse_before_h_mm'), 3)}/"
-            f"{_fmt(row.get('heldout_rmse_after_h_mm'), 3)} | "
-            f"{_fmt(row.get('heldout_rmse_before_Q_kN'))}/{_fmt(row.get('heldout_rmse_after_Q_kN'))}"
-            f" | {_fmt(r['floors']['mm'], 3)} / {_fmt(r['floors']['kN'])} | {r['evaluations']} | "
-            f"{r['t_diag']:.0f} |")
-    if timing:
-        lines += ["", "## Timing", "", "| survey | chain s | diagnose s (every model run new) | "
-                  "diagnose s (again, cached) | evaluations | missing |",
-                  "|---|---|---|---|---|---|"]
-        lines += [f"| {t['km']:g} km {t.get('hidden') or 'clean'}, validation, "
-                  f"{'load channels' if t.get('load_channels', True) else 'no load channels'} | "
-                  f"{t['t_chain']:.0f} | {t['t_diag']:.0f} | {t['t_again']:.1f} | "
-                  f"{t['evaluations']} | {', '.join(t.get('missing', [])) or '-'} |"
-                  for t in timing]
-    return "\n".join(lines)
-
-
-def timing_case(out: Path, km: float, hidden: str | None = None) -> dict:
-    """Diagnose on a ``km`` survey (clean, or ``hidden`` at the synth's default draw), every
-    model run new, then again with them cached (s). Load channels as in the matrix."""
-    load_channels = hidden in LOAD_CHANNELS
-    root = synth_survey(out / "in", km=km, seed=999, hidden=hidden, validation=True,
-                        load_channels=load_channels, overwrite=True)
-    if hidden == "void":
-        void_intervals_to_toml(root, json.loads((out / "in" / f"{root.name}.truth.json")
-                                                .read_text()))
-    work = out / "work" / root.name
+def chain_to_compare(root: Path, work: Path) -> float:
+    """The published model run's chain up to its compare, afresh (s)."""
+    t = time.perf_counter()
     shutil.rmtree(work, ignore_errors=True)
     opts = chain.ChainOptions()
-    t = time.perf_counter()
     chain.ingest_step(root, work)
     chain.align_step(root, work)
     chain.invert_step(root, work, opts)
     chain.simulate_prepare_step(root, work, opts)
     chain.compare_step(root, work, opts)
-    t_chain = time.perf_counter() - t
-    t = time.perf_counter()
-    s = chain.diagnose_step(root, work, opts)
-    t_diag = time.perf_counter() - t
-    t = time.perf_counter()
-    chain.diagnose_step(root, work, opts)  # every model evaluation is reused from work/
-    return {"km": km, "hidden": hidden, "load_channels": load_channels, "t_chain": t_chain,
-            "t_diag": t_diag, "t_again": time.perf_counter() - t,
-            "evaluations": s["evaluations"], "missing": list(s["missing"])}
+    return time.perf_counter() - t
 
 
-def fake_void_case(out: Path, seed: int, km: float) -> dict:
-    """The void test on clean track: clean survey ``seed`` (made as in the matrix) given 2-4
-    fake intervals of 2-8 m at random (drawn like the synth's), diagnosed with the void
-    candidate only. A ``missing`` here is a false call."""
-    import polars as pl
-
-    from pipeline.survey import M_PER_MI
-
-    name = f"SYN-{seed}-clean"
-    root, work = out / "in_fake" / name, out / "work_fake" / name
-    if not (work / "compare.json").exists():
-        src = out / "in" / name  # the matrix's clean survey, made again only if missing
-        if not src.exists():
-            src = synth_survey(out / "in", km=km, seed=seed, validation=True,
-                               load_channels=True)
-        shutil.rmtree(root, ignore_errors=True)
-        shutil.rmtree(work, ignore_errors=True)
-        shutil.copytree(src, root)
-        opts = chain.ChainOptions()
-        chain.ingest_step(root, work)
-        chain.align_step(root, work)
-        chain.invert_step(root, work, opts)
-        chain.simulate_prepare_step(root, work, opts)
-        chain.compare_step(root, work, opts)
-    mp = pl.read_parquet(work / "derived" / "residuals.parquet")["milepost"]
-    lo, hi = float(mp.min()) + 100 / M_PER_MI, float(mp.max()) - 100 / M_PER_MI
-    rng = np.random.default_rng(1000 + seed)
-    rows = []
-    for _ in range(int(rng.integers(2, 5))):
-        length = rng.uniform(2.0, 8.0) / M_PER_MI
-        a = rng.uniform(lo, hi)
-        rows.append([round(a, 6), round(a + length, 6)])
-    text = VOID_SECTION.sub("", (root / "survey.toml").read_text())
-    (root / "survey.toml").write_text(text + "\n[trackstiff.void]\nintervals = "
-                                      + json.dumps(rows) + "\n")
-    s = chain.diagnose_step(root, work, chain.ChainOptions(), candidates=("void",))
-    r = s["rows"][0]
-    return {"seed": seed, "n_intervals": len(rows), "verdict": r["verdict"], "spec": r["spec"],
-            "reduction_pct": r.get("reduction_pct"), "ci_low_pct": r.get("ci_low_pct"),
-            "p_value": r.get("p_value")}
-
-
-def naive_verdicts(work: Path, threshold_pct: float = 2.0) -> dict:
-    """The naive diagnosis, from the model runs a diagnosis left in ``work/diagnose/``: each
-    candidate's best in-sample reduction (%) of the combined RMSE (noise-floor units, every
-    compared row, ``pipeline.lab.diagnose.standardise``) over the single-effect fits tried
-    for it, called ``missing`` above the same practical threshold; no held-out blocks, no
-    interval, no correction for the many fits and candidates. Returns ``{"reductions":
-    {effect: %}, "missing": [effects, largest first]}``."""
-    import polars as pl
-
-    from pipeline.lab.diagnose import channel_floors, combined_rmse, standardise
-
-    keys = ["source", "channel", "rail", "milepost"]
-    base = pl.read_parquet(work / "derived" / "residuals.parquet",
-                           columns=[*keys, "unit", "residual"])
-    inv, v = standardise(base, channel_floors(base))
-    before = combined_rmse(base["residual"].to_numpy() * inv, v)
-    best: dict[str, float] = {}
-    for done in (work / "diagnose").glob("*/diagnose_eval.json"):
-        effects = json.loads(done.read_text())["options"]["effects"]
-        if len(effects) != 1:
-            continue  # a later step's run: the naive method stops at the first
-        run = pl.read_parquet(done.parent / "derived" / "residuals.parquet",
-                              columns=[*keys, "residual"])
-        r = base.select(keys).join(run, on=keys, how="left", maintain_order="left")
-        z = r["residual"].fill_null(np.nan).to_numpy() * inv
-        ok = np.isfinite(z)
-        pct = 100.0 * (1.0 - combined_rmse(np.where(ok, z, 0.0), np.where(ok, v, 0.0))
-                       / before)
-        name = effects[0].split(":")[0]
-        best[name] = max(best.get(name, -np.inf), pct)
-    missing = sorted((e for e, p in best.items() if p > threshold_pct), key=lambda e: -best[e])
-    return {"reductions": best, "missing": missing}
-
-
-def _tally(called: list[list[str]], hidden: str | None) -> tuple[str, int]:
-    """("first correct/cases", effects called other than the hidden one) over cases."""
-    first = (sum(bool(m) and m[0] == hidden for m in called) if hidden
-             else sum(not m for m in called))
-    return f"{first}/{len(called)}", sum(len([e for e in m if e != hidden]) for m in called)
-
-
-def naive_report(out: Path) -> str:
-    """The naive confusion over every bench survey of ``out/work`` (SYN-<seed>-<hidden>),
-    beside the diagnosis's own verdicts from the same files."""
-    rows = []
-    for work in sorted((out / "work").glob("SYN-*")):
-        seed, hidden = work.name.split("-", 2)[1:]
-        if seed == "999" or not (work / "diagnosis.json").exists():
-            continue  # the timing survey
-        real = json.loads((work / "diagnosis.json").read_text())["missing"]
-        rows.append((None if hidden == "clean" else hidden, naive_verdicts(work),
-                     [m.split(":")[0] for m in real]))
-    lines = ["## The naive diagnosis (in-sample, best fit, no interval) beside ours", "",
-             "| hidden | cases | naive: first correct | naive: other effects called | "
-             "ours: first correct | ours: other effects called |", "|---|---|---|---|---|---|"]
-    for hidden in [*CASES, None]:
-        rs = [r for r in rows if r[0] == hidden]
-        if not rs:
+def truth_voids(truth: dict) -> list[tuple[float, float]]:
+    """The truth's void intervals longer than 2 m: (milepost start, end)."""
+    out = []
+    for rec in _hidden_records(truth):
+        if rec.get("name") != "void":
             continue
-        nf, no = _tally([r[1]["missing"] for r in rs], hidden)
-        of, oo = _tally([r[2] for r in rs], hidden)
-        lines.append(f"| {hidden or 'clean'} | {len(rs)} | {nf} | {no} | {of} | {oo} |")
+        for iv in rec["params"].get("intervals") or []:
+            if (iv["milepost_end"] - iv["milepost_start"]) * M_PER_MI > 2.0:
+                out.append((iv["milepost_start"], iv["milepost_end"]))
+    return out
+
+
+def _hidden_records(truth: dict) -> list[dict]:
+    h = truth.get("hidden_effects") or truth.get("hidden_effect")
+    if h is None:
+        return []
+    return h if isinstance(h, list) else [h]
+
+
+def void_location(summary: dict, truth: dict, span: tuple[float, float]) -> dict:
+    """How many of the truth's voids (> 2 m, inside the compared span) the diagnosis located
+    with both ends within ``LOCATED_M``, and how many it located that match none."""
+    true = [t for t in truth_voids(truth) if span[0] <= t[0] and t[1] <= span[1]]
+    found = [(v["milepost_start"], v["milepost_end"])
+             for v in summary.get("located", {}).get("void", {}).get("intervals", [])
+             if not v.get("hint")]
+    tol = LOCATED_M / M_PER_MI
+    hit = [any(abs(a - f0) <= tol and abs(b - f1) <= tol for f0, f1 in found) for a, b in true]
+    near_any = [any(f0 - 30 / M_PER_MI <= b and a <= f1 + 30 / M_PER_MI for a, b in true)
+                for f0, f1 in found]
+    return {"true": len(true), "located": int(sum(hit)), "found": len(found),
+            "found_false": int(sum(not x for x in near_any))}
+
+
+def run_case(out: Path, part: str, hidden, params: dict, seed: int, km: float,
+             noise: str = "white 0.15 mm") -> dict:
+    tag = ("+".join(hidden) if isinstance(hidden, (list, tuple)) else hidden) or "clean"
+    name = f"B{seed}-{abs(hash((part, tag, noise))) % 10_000:04d}"  # no hint in the id
+    t0 = time.perf_counter()
+    root = make_survey(out, name, hidden, params, seed, km, *NOISES[noise])
+    truth = json.loads((out / "in" / f"{name}.truth.json").read_text())
+    t_synth = time.perf_counter() - t0
+    work = out / "work" / name
+    t_chain = chain_to_compare(root, work)
+    t = time.perf_counter()
+    s = chain.diagnose_step(root, work, chain.ChainOptions())
+    t_diag = time.perf_counter() - t
+    import polars as pl
+
+    res = pl.read_parquet(work / "derived" / "residuals.parquet", columns=["milepost"])
+    span = (float(res["milepost"].min()), float(res["milepost"].max()))
+    missing = [m.split(":")[0] for m in s["missing"]]
+    rows = {r["effect"]: r for r in s["rows"]}
+    return {"part": part, "hidden": hidden, "params": params, "seed": seed, "noise": noise,
+            "name": name, "missing": missing, "first": missing[0] if missing else None,
+            "verdicts": {e: r["verdict"] for e, r in rows.items()},
+            "rows": {e: {k: r.get(k) for k in ("reduction_pct", "ci_low_pct", "spec", "note",
+                                                "heldout_rmse_before_h_mm",
+                                                "heldout_rmse_after_h_mm",
+                                                "heldout_rmse_before_Q_kN",
+                                                "heldout_rmse_after_Q_kN")}
+                     for e, r in rows.items()},
+            "conclusion": s["conclusion"],
+            "unexplained": [{k: e.get(k) for k in ("source", "rms_noise_units", "where",
+                                                   "wavelength_m", "growth_exponent",
+                                                   "locked_to")} for e in s["unexplained"]],
+            "signature_rms": {src: sig["rms_noise_units"] for src, sig in
+                              s["signature"].items()},
+            "voids": void_location(s, truth, span),
+            "t_synth": t_synth, "t_chain": t_chain, "t_diag": t_diag,
+            "evaluations": s["evaluations"]}
+
+
+def naive_case(old: Path, out: Path, r: dict) -> dict:
+    """The lab before issue 11 (checkout ``old``) on the same survey, in a subprocess."""
+    code = (
+        "import json, sys, shutil; from pathlib import Path; from pipeline import chain\n"
+        "root, work = Path(sys.argv[1]), Path(sys.argv[2]); shutil.rmtree(work, True)\n"
+        "o = chain.ChainOptions()\n"
+        "for f in (chain.ingest_step, chain.align_step): f(root, work)\n"
+        "chain.invert_step(root, work, o); chain.simulate_prepare_step(root, work, o)\n"
+        "chain.compare_step(root, work, o); s = chain.diagnose_step(root, work, o)\n"
+        "print(json.dumps({'missing': s['missing'], 'conclusion': s['conclusion'],"
+        " 'verdicts': {x['effect']: [x['verdict'], x.get('note')] for x in s['rows']},"
+        " 'structure': list(s['unexplained_structure'])}))\n")
+    root = out / "in" / r["name"]
+    work = out / "work_naive" / r["name"]
+    env = {**os.environ, "PYTHONPATH": str(old)}
+    t = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", code, str(root), str(work)], env=env,
+                       capture_output=True, text=True, cwd=str(old))
+    if p.returncode:
+        return {"error": p.stderr.strip().splitlines()[-1] if p.stderr else "failed"}
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    got["missing"] = [m.split(":")[0] for m in got["missing"]]
+    got["t_diag"] = time.perf_counter() - t
+    return got
+
+
+def report(results: list[dict]) -> str:
+    lines = [f"# bench_diagnose ({dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC)", "",
+             f"Machine: {machine()}", "",
+             "Surveys with a validation run and a lighter pass; no load channels, no void "
+             "intervals anywhere.", ""]
+    matrix = [r for r in results if r["part"] == "matrix"]
+    if matrix:
+        effects = list(CASES)
+        lines += ["## Hidden catalogue effects (rows: hidden; columns: first called "
+                  "missing)", "", "| hidden \\ first | " + " | ".join(effects)
+                  + " | none | first correct |", "|---" * (len(effects) + 3) + "|"]
+        total = 0
+        for hidden in effects:
+            rs = [r for r in matrix if r["hidden"] == hidden]
+            if not rs:
+                continue
+            counts = [sum(r["first"] == e for r in rs) for e in effects]
+            ok = sum(r["first"] == hidden for r in rs)
+            total += ok
+            lines.append(f"| {hidden} | " + " | ".join(map(str, counts)) +
+                         f" | {sum(r['first'] is None for r in rs)} | {ok}/{len(rs)} |")
+        vs = [r["voids"] for r in matrix if r["hidden"] == "void"]
+        lines += ["", f"Named `missing` and first: **{total}/{len(matrix)}**.", ""]
+        if vs:
+            t, h = sum(v["true"] for v in vs), sum(v["located"] for v in vs)
+            lines.append(f"Void intervals longer than 2 m located within {LOCATED_M:g} m: "
+                         f"**{h}/{t}** ({100 * h / max(t, 1):.0f} %); located intervals "
+                         f"matching no void: {sum(v['found_false'] for v in vs)} of "
+                         f"{sum(v['found'] for v in vs)}.")
+        dl = [r for r in matrix if r["hidden"] == "dynamic_load"]
+        if dl:
+            lines.append(f"dynamic_load found with no load channels: "
+                         f"**{sum('dynamic_load' in r['missing'] for r in dl)}/{len(dl)}**.")
+        lines.append("")
+    clean = [r for r in results if r["part"] == "clean"]
+    if clean:
+        lines += ["## Clean seeds (false calls)", "", "| noise | seeds | false calls | "
+                  "largest reduction % (its CI low) | effects called |", "|---|---|---|---|---|"]
+        for noise in NOISES:
+            rs = [r for r in clean if r["noise"] == noise]
+            if not rs:
+                continue
+            best = max(((row["reduction_pct"] or -1e9, row["ci_low_pct"], e)
+                        for r in rs for e, row in r["rows"].items()
+                        if row["reduction_pct"] is not None), default=None)
+            called = [m for r in rs for m in r["missing"]]
+            lines.append(f"| {noise} | {len(rs)} | **{sum(bool(r['missing']) for r in rs)}** | "
+                         + (f"{best[0]:.2f} ({best[1]:.2f}, {best[2]})" if best else "-")
+                         + f" | {', '.join(called) or '-'} |")
+        lines.append("")
+    outside = [r for r in results if r["part"] == "outside"]
+    if outside:
+        lines += ["## Effects outside the catalogue", "", "| hidden | seed | catalogue effects "
+                  "called | max RMS x floor | reported unexplained (where; wavelength m; "
+                  "locked to) |", "|---|---|---|---|---|"]
+        for r in outside:
+            u = r["unexplained"]
+            desc = "; ".join(f"{e['source']}: {len(e['where'])} stretches, "
+                             f"{e['wavelength_m'] or 0:.0f} m, {e['locked_to']}" for e in u)
+            lines.append(f"| {r['hidden']} | {r['seed']} | {', '.join(r['missing']) or 'none'}"
+                         f" | {max(r['signature_rms'].values()):.2f} | {desc or '-'} |")
+        lines.append("")
+    pairs = [r for r in results if r["part"] == "pairs"]
+    if pairs:
+        lines += ["## Two effects at once", "", "| hidden | missing (order) | both found |",
+                  "|---|---|---|"]
+        both = 0
+        for r in pairs:
+            ok = all(h in r["missing"] for h in r["hidden"])
+            both += ok
+            lines.append(f"| {' + '.join(r['hidden'])} | {', '.join(r['missing']) or '-'} | "
+                         f"{'yes' if ok else 'no'} |")
+        lines += ["", f"Both found: **{both}/{len(pairs)}**.", ""]
+    timing = [r for r in results if r["part"] == "timing"]
+    if timing:
+        lines += ["## Timing", "", "| survey | chain s | diagnose s | model runs | missing |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {r['km']:g} km, {r['hidden'] or 'clean'} hidden | {r['t_chain']:.0f} | "
+                  f"{r['t_diag']:.0f} | {r['evaluations']} | {', '.join(r['missing']) or '-'} |"
+                  for r in timing]
+        lines.append("")
+    naive = [r for r in results if r.get("naive")]
+    if naive:
+        lines += ["## Beside it: the lab before issue 11, on the same surveys", "",
+                  "| part | cases | right effect first (ours / before) | false calls on clean "
+                  "(ours / before) | unexplained reported (ours / before) |",
+                  "|---|---|---|---|---|"]
+        for part in ("matrix", "clean", "outside", "pairs"):
+            rs = [r for r in naive if r["part"] == part and "error" not in r["naive"]]
+            if not rs:
+                continue
+
+            def right(r: dict, key: str, part: str = part) -> bool:
+                m = r["missing"] if key == "ours" else r["naive"]["missing"]
+                if part == "matrix":
+                    return bool(m) and m[0] == r["hidden"]
+                if part == "pairs":
+                    return all(h in m for h in r["hidden"])
+                return not m
+
+            ours = sum(right(r, "ours") for r in rs)
+            before = sum(right(r, "naive") for r in rs)
+            fc = (f"{sum(bool(r['missing']) for r in rs)} / "
+                  f"{sum(bool(r['naive']['missing']) for r in rs)}" if part == "clean" else "-")
+            un = (f"{sum(bool(r['unexplained']) for r in rs)} / "
+                  f"{sum(bool(r['naive']['structure']) for r in rs)}")
+            lines.append(f"| {part} | {len(rs)} | {ours} / {before} | {fc} | {un} |")
+        lines.append("")
+    lines += ["## Cases", "", "| part | hidden | noise | seed | missing | conclusion | "
+              "diagnose s | runs |", "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        hid = r["hidden"] if not isinstance(r["hidden"], list) else "+".join(r["hidden"])
+        lines.append(f"| {r['part']} | {hid or 'clean'} | {r['noise']} | {r['seed']} | "
+                     f"{', '.join(r['missing']) or '-'} | {r['conclusion'][:160]} | "
+                     f"{r['t_diag']:.0f} | {r['evaluations']} |")
     return "\n".join(lines)
 
 
+def todo(parts: set[str], per: int, n_clean: int, km: float, timing_km: float) -> list:
+    out = []
+    if "matrix" in parts:
+        out += [("matrix", h, CASES[h][j], 100 + 10 * list(CASES).index(h) + j, km,
+                 "white 0.15 mm") for j in range(per) for h in CASES]
+    if "clean" in parts:
+        out += [("clean", None, {}, 200 + k, km, noise) for noise in NOISES
+                for k in range(n_clean)]
+    if "outside" in parts:
+        out += [("outside", h, {}, 300 + 10 * i + j, km, "white 0.15 mm")
+                for i, h in enumerate(OUTSIDE) for j in range(3)]
+    if "pairs" in parts:
+        out += [("pairs", list(p), {e: PAIR_PARAMS.get(e, {}) for e in p}, 400 + i, km,
+                 "white 0.15 mm") for i, p in enumerate(PAIRS)]
+    if "timing" in parts:
+        out += [("timing", h, {}, 999, timing_km, "white 0.15 mm")
+                for h in ("dynamic_load", "void")]
+    return out
+
+
 def limit_memory(gib: float) -> None:
-    """Cap this process's data segment: a model run at extreme parameters (tiny stable steps)
-    then fails with MemoryError, which the diagnosis reports for that candidate, instead of
-    the kernel's OOM killer ending the whole bench."""
+    """Cap the data segment: a model run at extreme parameters then fails with MemoryError,
+    which the diagnosis reports, instead of the OOM killer ending the bench."""
     import resource
 
     cap = int(gib * 2**30)
@@ -333,72 +353,40 @@ def limit_memory(gib: float) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_lab"))
     ap.add_argument("--km", type=float, default=4.0)
-    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_diagnose"))
-    ap.add_argument("--only", default=None, help="comma-separated hidden effects (and 'clean')")
-    ap.add_argument("--clean", type=int, default=10, help="clean seeds")
-    ap.add_argument("--per", type=int, default=3, help="cases per hidden effect (at most 3)")
-    ap.add_argument("--timing-km", type=float, default=12.0, help="0: skip the timing case")
-    ap.add_argument("--timing-hidden", default="",
-                    help="comma-separated hidden effects timed too (after the clean one)")
-    ap.add_argument("--no-matrix", action="store_true", help="timing cases only")
-    ap.add_argument("--results", type=Path, default=None, help="JSON lines of every case")
-    ap.add_argument("--naive", action="store_true",
-                    help="print the naive diagnosis's confusion over the surveys in --out")
-    ap.add_argument("--report-only", action="store_true",
-                    help="print the report of the cases already in the results file")
-    ap.add_argument("--max-gib", type=float, default=12.0, help="memory cap (GiB)")
-    ap.add_argument("--reuse", action="store_true",
-                    help="keep the surveys and compares already in --out (diagnose again)")
-    ap.add_argument("--fake-voids", type=int, default=0,
-                    help="clean seeds 200.. given fake void intervals (the void test's false "
-                         "calls); 0: skip")
+    ap.add_argument("--parts", default="matrix,clean,outside,pairs,timing")
+    ap.add_argument("--per", type=int, default=3, help="seeds per hidden effect")
+    ap.add_argument("--clean", type=int, default=10, help="clean seeds per noise")
+    ap.add_argument("--timing-km", type=float, default=12.0)
+    ap.add_argument("--naive", type=Path, default=None,
+                    help="a checkout of the lab before issue 11: diagnose the same surveys")
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--max-gib", type=float, default=12.0)
     args = ap.parse_args()
     limit_memory(args.max_gib)
-    only = set(args.only.split(",")) if args.only else None
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    log = args.results or out / "results.jsonl"
-    timing_log = out / "timing.json"
-    if args.naive:
-        print(naive_report(out))
-        return
-    if args.report_only:
-        results = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-        timing = json.loads(timing_log.read_text()) if timing_log.exists() else []
-        print(report(results, [timing] if isinstance(timing, dict) else timing, args.km))
-        return
-    timing = []
-    if args.timing_km > 0:  # first, while the machine is least busy with this bench
-        for hidden in [None, *filter(None, args.timing_hidden.split(","))]:
-            timing.append(timing_case(out, args.timing_km, hidden))
-            timing_log.write_text(json.dumps(timing))
-            print(f"timing: {timing[-1]}", file=sys.stderr, flush=True)
-    results = []
-    if not args.no_matrix:
-        names = [h for h in CASES if only is None or h in only]
-        todo = [(h, CASES[h][j], 100 + 10 * list(CASES).index(h) + j)
-                for j in range(args.per) for h in names]  # one of each effect, then again
-        if only is None or "clean" in only:
-            todo += [(None, {}, 200 + k) for k in range(args.clean)]
-        for hidden, params, seed in todo:
-            r = run_case(out, hidden, params, seed, args.km, args.reuse)
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = args.out / "results.jsonl"
+    results = ([json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+               if log.exists() else [])
+    if not args.report_only:
+        done = {(r["part"], json.dumps(r["hidden"]), r["seed"], r["noise"]) for r in results}
+        for part, hidden, params, seed, km, noise in todo(set(args.parts.split(",")), args.per,
+                                                         args.clean, args.km, args.timing_km):
+            if (part, json.dumps(hidden), seed, noise) in done:
+                continue
+            r = run_case(args.out, part, hidden, params, seed, km, noise)
+            r["km"] = km
+            if args.naive is not None and part != "timing":
+                r["naive"] = naive_case(args.naive, args.out, r)
             results.append(r)
             with open(log, "a") as fh:
                 fh.write(json.dumps(r, default=str) + "\n")
-            print(f"{hidden or 'clean'} {params} seed {seed}: missing {r['missing']} "
-                  f"({r['t_diag']:.0f} s diagnose)", file=sys.stderr, flush=True)
-    print(report(results, timing, args.km))
-    if args.fake_voids:
-        fake = [fake_void_case(out, 200 + k, args.km) for k in range(args.fake_voids)]
-        print("\n## The void test on clean track (fake intervals)\n\n| seed | intervals | "
-              "verdict | fitted | reduction % | CI low % | p |\n|---|---|---|---|---|---|---|")
-        for f in fake:
-            print(f"| {f['seed']} | {f['n_intervals']} | {f['verdict']} | {f['spec']} | "
-                  f"{_fmt(f['reduction_pct'])} | {_fmt(f['ci_low_pct'])} | "
-                  f"{_fmt(f['p_value'], 3)} |")
-        print(f"\n`missing` calls: {sum(f['verdict'] == 'missing' for f in fake)} of "
-              f"{len(fake)}.")
+            print(f"{part} {hidden or 'clean'} {noise} seed {seed}: missing {r['missing']} "
+                  f"({r['t_diag']:.0f} s)" + (f"; before: {r['naive'].get('missing')}"
+                                              if r.get("naive") else ""),
+                  file=sys.stderr, flush=True)
+    print(report(results))
 
 
 if __name__ == "__main__":

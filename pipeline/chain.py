@@ -514,6 +514,9 @@ class InversionContext:
     trackstiff: dict = field(default_factory=dict)  # survey.toml's [trackstiff] tables
     config_file: str = "survey.toml"
     cache: dict = field(default_factory=dict)  # what hooks compute once per run (tables)
+    # dynamic_load without load channels: rail -> the ridden measuring-wheel load (kN) of
+    # each row ({}: not ridden yet, so the nominal load); None: no ride (a log is needed)
+    ridden_wheel_load_kN: dict | None = None
 
     @property
     def s_axle_m(self) -> np.ndarray:
@@ -552,11 +555,12 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     The rows come out per batch of ``INVERT_BATCH_ROWS`` samples, rail L then R; each rail of
     a batch is read, inverted and written a slice at a time (a row group of the aligned log,
     at most ``INVERT_SLICE_ROWS`` samples: what the effects see), and the 10 m bins are summed
-    slice by slice. Memory stays flat with the survey's length."""
-    import pyarrow.parquet as pq
+    slice by slice. Memory stays flat with the survey's length.
 
-    from pipeline.ingest._pipe import Background
-
+    With ``dynamic_load`` on and no load channels in the log, ``P`` is the survey's own car
+    ridden over the current stiffness (physics.md section 3): invert at the nominal load,
+    ride, invert with the ridden measuring-wheel loads, and so on to a fixed point
+    (``iterations`` rides at most; :func:`ridden_main_loads`, docs/inversion.md)."""
     folder = open_survey(survey_dir)
     cfg = folder.config
     work = Path(work_dir)
@@ -574,6 +578,50 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
     ids = {"survey_id": cfg.survey_id, "line_id": cfg.line_id,
            "inversion": model["inversion"], "model_run_id": run_id}
     (work / "derived").mkdir(parents=True, exist_ok=True)
+    dynamic = next((e for e in effects if e.name == "dynamic_load"), None)
+    ridden = dynamic is not None and not _has_load_channels(work)
+    loads = {} if ridden else None  # first pass: the nominal load
+    history = []
+    for it in range(int(dynamic["iterations"]) + 1 if ridden else 1):
+        counts, sums = _invert_run(folder, work, inv, effects, ids, loads, vehicle)
+        if not ridden or it == int(dynamic["iterations"]):
+            break
+        new = ridden_main_loads(survey_dir, work, options)
+        old = loads or {r: np.full(new[r].shape, cfg.nominal_wheel_kN) for r in new}
+        change = np.concatenate([np.abs(new[r] - old[r]) for r in new])
+        change = change[np.isfinite(change)]
+        history.append({"ride": it + 1, "max_change_kN": float(change.max(initial=0.0)),
+                        "rms_change_kN": float(np.sqrt(np.mean(change ** 2)))
+                        if change.size else 0.0})
+        loads = new
+        if it > 0 and history[-1]["max_change_kN"] < DYNAMIC_LOAD_TOL_KN:
+            counts, sums = _invert_run(folder, work, inv, effects, ids, loads, vehicle)
+            break
+    binned = average_bins(sums, inv, ids)
+    with _new_file(work / "derived" / "stiffness_10m.parquet") as tmp:
+        wh.STIFFNESS_10M.conform(binned).write_parquet(tmp)
+    summary = {"model_run_id": run_id, "key": key, "quality_counts": counts,
+               "options": options.as_dict(), "model": model,
+               "effects": [e.as_dict() for e in effects]}
+    if ridden:
+        summary["dynamic_load"] = {"source": "ridden", "rides": history}
+    _write_json(work / "invert.json", summary)
+    return summary
+
+
+DYNAMIC_LOAD_TOL_KN = 0.05  # fixed point reached: no measuring-wheel load moves by more
+
+
+def _invert_run(folder: SurveyFolder, work: Path, inv, effects: list, ids: dict,
+                loads: dict | None, vehicle) -> tuple[dict, list]:
+    """One inversion of the whole main run into ``derived/stiffness.parquet``: the quality
+    counts and the 10 m bins' partial sums. ``loads``: rail -> the ridden measuring-wheel
+    load (kN) of every aligned row (``{}``: not ridden yet, the nominal load), or None."""
+    import pyarrow.parquet as pq
+
+    from pipeline.ingest._pipe import Background
+
+    cfg = folder.config
     out_path = work / "derived" / "stiffness.parquet"
     source = pq.ParquetFile(work / "aligned" / "deflection.parquet")
     schema = wh.STIFFNESS.arrow_schema()
@@ -590,13 +638,17 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
             stop = min(start + INVERT_BATCH_ROWS, n_rows)
             for rail in ("L", "R"):
                 cols = None if effects else [*INVERT_COLUMNS, f"h_{_SIDE[rail]}_mm"]
+                at = start
                 for d in _row_range(source, cols, start, stop, INVERT_SLICE_ROWS):
                     ctx = InversionContext(d, folder.rel(folder.files["deflection"]), work,
                                            cfg.sign, cfg.sensor.distance_m,
                                            vehicle.axle_spacing_m, "geometry" in folder.files,
                                            profiles, cfg.rail.EI_Nm2, cfg.nominal_wheel_kN,
                                            cfg.trackstiff,
-                                           str(folder.rel(folder.root / "survey.toml")), cache)
+                                           str(folder.rel(folder.root / "survey.toml")), cache,
+                                           None if loads is None else
+                                           {r: a[at:at + d.height] for r, a in loads.items()})
+                    at += d.height
                     rows = wh.STIFFNESS.conform(_invert_rail(d, rail, cfg, inv, effects, ctx)
                                                 .with_columns(**{k: pl.lit(v)
                                                                  for k, v in ids.items()}))
@@ -604,14 +656,47 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
                         counts[q] = counts.get(q, 0) + n
                     sums.append(bin_sums(rows))
                     behind.submit(writer.write_table, rows.to_arrow().cast(schema))
-    binned = average_bins(sums, inv, ids)
-    with _new_file(work / "derived" / "stiffness_10m.parquet") as tmp:
-        wh.STIFFNESS_10M.conform(binned).write_parquet(tmp)
-    summary = {"model_run_id": run_id, "key": key, "quality_counts": counts,
-               "options": options.as_dict(), "model": model,
-               "effects": [e.as_dict() for e in effects]}
-    _write_json(work / "invert.json", summary)
-    return summary
+    return counts, sums
+
+
+def ridden_main_loads(survey_dir: str | Path, work: Path, options: ChainOptions
+                      ) -> dict[str, np.ndarray]:
+    """The main run's measuring-wheel loads (kN, axle 1, instantaneous: what bends the rail
+    under the sensor) per rail at every aligned row: the survey's car ridden over the track
+    of the current ``derived/stiffness.parquet`` (and the aligned geometry) at the run's own
+    speed, with the options' simulation effects. Lays ``derived/track`` on the way (the
+    simulate step lays it again from the final stiffness)."""
+    from pipeline.simulate import Layout, track_meta
+    from pipeline.vehicle import laws as wheel_laws
+
+    folder = open_survey(survey_dir)
+    simulate_prepare_step(survey_dir, work, options)
+    d = pl.read_parquet(work / "aligned" / "deflection.parquet",
+                        columns=["s_axle_m", "speed_true_mps"])
+    track_path = work / "derived" / "track"
+    meta = track_meta(track_path)
+    layout = Layout(meta["s0_m"], meta["sign"])
+    x = layout.sign * (d["s_axle_m"].to_numpy() - layout.s0_m)
+    vehicle = simulation_setup(folder, options)[0]
+    P = ridden_axle1_loads(work, vehicle, wheel_laws.load_laws(track_path / "laws-measured"),
+                           x, d["speed_true_mps"].to_numpy())
+    nominal = folder.config.nominal_wheel_kN
+    return {r: np.where(np.isfinite(P[k]), P[k], nominal) for k, r in enumerate("LR")}
+
+
+def ridden_axle1_loads(work: Path, vehicle, laws, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Axle 1's instantaneous wheel loads (kN, rows L and R) of ``vehicle`` ridden over the
+    measured track of ``work`` at chainages ``x`` (m, the axle's) and speeds ``v`` (m/s);
+    NaN where the ride does not reach (its start transient, beyond the track)."""
+    v = np.where(np.isfinite(v) & (v > 0), v, np.nanmedian(v))
+    ride = _ride(work, vehicle, laws, x, v, lowpass=False, output_dx_m=0.05)
+    out = np.full((2, x.size), np.nan)
+    if ride is None:
+        return out
+    spline, first, last = ride
+    inside = (x >= first) & (x <= last)
+    out[:, inside] = spline(x[inside])[:2]
+    return out
 
 
 _SIDE = {"L": "left", "R": "right"}
@@ -860,7 +945,7 @@ def _between_tags(fit: align.TagFit, odometer_m: np.ndarray) -> np.ndarray:
 
 
 def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_model,
-                   effects) -> list:
+                   effects, options: ChainOptions) -> list:
     """A pass's h_left/h_right against the main run's modulus, this pass's car and load."""
     from pipeline.lab.compare import Channel, modulus_at, predict_pass_h, sample_every
     from pipeline.stiffness.forward import forward_yr
@@ -877,10 +962,15 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
     forward = forward_yr(inv_model["inversion"], cfg.rail.EI_Nm2, cfg.sensor.distance_m,
                          vehicle.axle_spacing_m, inv_model.get("y_c_mm") or 5.0)
     P0 = run.nominal_wheel_kN or cfg.nominal_wheel_kN
+    ridden = None
+    if any(e.name == "dynamic_load" for e in effects):
+        ridden = _ridden_pass_loads(work, folder, run, d, s_axle[keep], sign, fit, vehicle,
+                                    options, P0)
     ctx = InversionContext(d, folder.rel(run.files["deflection"]), work, sign,
                            cfg.sensor.distance_m, vehicle.axle_spacing_m,
                            "geometry" in folder.files, {}, cfg.rail.EI_Nm2, P0, cfg.trackstiff,
-                           str(folder.rel(folder.root / "survey.toml")))
+                           str(folder.rel(folder.root / "survey.toml")),
+                           ridden_wheel_load_kN=ridden)
     out = []
     for rail in ("L", "R"):
         side = "left" if rail == "L" else "right"
@@ -901,6 +991,30 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
         out.append(Channel(prefix, f"h_{side}", "mm", rail, milepost, h,
                            cfg.sensor.H_mm - yr - term))
     return out
+
+
+def _ridden_pass_loads(work: Path, folder: SurveyFolder, run, d: pl.DataFrame,
+                       s_axle: np.ndarray, sign: int, fit, vehicle, options: ChainOptions,
+                       P0_kN: float) -> dict[str, np.ndarray] | None:
+    """dynamic_load on a pass without load channels: its own car (``vehicle``, at its load)
+    ridden over the measured track at its speed, axle 1's loads at the rows of ``d`` (None:
+    no track laid, or a pass against the main run's direction, which keeps its nominal
+    load)."""
+    from pipeline.simulate import Layout, track_meta
+    from pipeline.vehicle import laws as wheel_laws
+
+    track_path = work / "derived" / "track"
+    if not (track_path / "meta.json").exists():
+        return None
+    meta = track_meta(track_path)
+    layout = Layout(meta["s0_m"], meta["sign"])
+    if sign != layout.sign:
+        return None
+    x = layout.sign * (s_axle - layout.s0_m)
+    v = d["speed_mps"].to_numpy() * fit.speed_factor(d["odometer_m"].to_numpy())
+    car = simulation_setup(folder, options, vehicle)[0]
+    P = ridden_axle1_loads(work, car, wheel_laws.load_laws(track_path / "laws-measured"), x, v)
+    return {r: np.where(np.isfinite(P[k]), P[k], P0_kN) for k, r in enumerate("LR")}
 
 
 def _ride(work: Path, vehicle, laws, x: np.ndarray, v: np.ndarray, lowpass: bool,
@@ -1077,7 +1191,7 @@ def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpt
                                 columns=["rail", "milepost", "u_MPa"])
         for run in folder.passes:
             channels += _pass_channels(folder, work, run, reference, stiff, inv["model"],
-                                       effects)
+                                       effects, options)
         del stiff
     has_track = (work / "derived" / "track" / "meta.json").exists()
     if has_track and _has_load_channels(work):
@@ -1296,12 +1410,6 @@ DIAGNOSE_BOOT = 2000
 DIAGNOSE_ALPHA = 0.05  # family-wise, Holm over each step's candidates
 DIAGNOSE_THRESHOLD_PCT = 2.0  # practical threshold of the held-out reduction (docs/lab.md)
 DIAGNOSE_MAX_STEPS = 3
-DIAGNOSE_CORR = 0.9  # sensitivity columns correlating above this: not identifiable
-DIAGNOSE_TOUCH = 0.05  # a sample whose prediction the fit moves by more (noise-floor units)
-DIAGNOSE_GN_STEPS = 2  # Gauss-Newton refits (each one evaluation) after the probes
-DIAGNOSE_REFINE = 1  # a screen passer's further iterations (fresh sensitivities) to confirm it
-DIAGNOSE_TRUST = 8.0  # a Gauss-Newton step moves each parameter at most this many probe steps
-DIAGNOSE_FOLD_REACH = 1.0  # a fold's fit moves each parameter at most this many probe steps
 _INVERSION_HOOKS = ("adjust_yr_mm", "wheel_load_kN", "inversion_params", "adjust_inversion")
 
 
@@ -1409,6 +1517,50 @@ def _inside(milepost: np.ndarray, intervals: list[tuple[float, float]]) -> np.nd
     return m
 
 
+def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, base,
+                   evaluate, hints: list[tuple[float, float]]):
+    """Where the void candidate is tried at this step (``pipeline.lab.voids``): one comb
+    model run on top of ``current`` gives every channel's response to a void; the energy
+    filter locates voids in the current residual ``z``; each compared run and rail is judged
+    near the voids located without it (and near survey.toml's intervals, a hint given before
+    any data). Returns ``(candidate, near rows, placebo copies, record)`` or the reason
+    nothing is tried."""
+    import dataclasses
+
+    from pipeline.lab import diagnose as dg
+    from pipeline.lab import voids as vd
+
+    alpha = float(cand.fixed.get("alpha", 0.2))
+    mp = res["milepost"].to_numpy()
+    teeth = vd.comb(float(mp.min()), float(mp.max()))
+    if len(teeth) < 6:
+        return "the compared track is too short to learn a void's signature (under 6 teeth)"
+    r = evaluate(tuple([*current, vd.comb_spec(teeth, alpha)])) * base.inv_sigma
+    delta = z - np.where(np.isfinite(r), r, z)
+    loc = vd.locate(res, z, delta, teeth, VOID_REACH_M)
+    if loc.voids:  # the model's own waveform of the located voids must fit, in sign
+        r = evaluate(tuple([*current, vd.void_spec(loc.voids, 1.0, alpha)])) * base.inv_sigma
+        column = z - np.where(np.isfinite(r), r, z)
+        loc = vd.confirm_by_waveform(res, z, column, base.v, loc, VOID_REACH_M)
+    found = [{"milepost_start": v.milepost_start, "milepost_end": v.milepost_end,
+              "length_m": v.length_m, "rail": v.rail, "z": v.z, "g_mm_scan": v.g_mm,
+              "found_without": f} for v, f in zip(loc.voids, loc.found_without, strict=True)]
+    near = loc.near.copy()
+    intervals = [(v.milepost_start, v.milepost_end) for v in loc.voids]
+    reach = VOID_REACH_M / M_PER_MI
+    for lo, hi in hints:  # the user's suspected stretches: judged on every run
+        near |= (mp >= lo - reach) & (mp <= hi + reach)
+        intervals.append((lo, hi))
+        found.append({"milepost_start": lo, "milepost_end": hi, "hint": True})
+    if not intervals:
+        return ("no void located: no energy-filter peak above "
+                f"{vd.THRESHOLD:g} in the data of two groups or more")
+    rows = ",".join(f"[{lo:.7f},{hi:.7f}]" for lo, hi in sorted(intervals))
+    located = dataclasses.replace(cand, extra=f"intervals=[{rows}]")
+    channel_id = res.select(pl.struct("source", "channel").rank("dense")).to_series().to_numpy()
+    return located, near, dg.placebo_shifts(mp, channel_id, near), {"intervals": found}
+
+
 def _diag_on_rows(base: pl.DataFrame, other: pl.DataFrame) -> np.ndarray:
     """``other``'s residual on ``base``'s rows (NaN where ``other`` has no such row)."""
     keys = ["source", "channel", "milepost"]
@@ -1444,316 +1596,6 @@ def _survey_has(folder: SurveyFolder, work: Path, res: pl.DataFrame) -> set[str]
     return have
 
 
-@dataclass
-class _Tried:
-    """One candidate fitted and judged at one step."""
-
-    cand: object
-    x: np.ndarray
-    z_fit: np.ndarray  # standardised residual of the full-data fit (evaluated)
-    column: np.ndarray  # change of the standardised prediction the fit makes
-    held: object
-    evaluations: int
-    em: object = None  # the emulator the folds were fitted with
-    specs: tuple = ()
-    confirmed: bool = False  # held-out residuals from the model itself at the folds' fits
-    note: str = ""
-
-
-class _EvalFailedError(Exception):
-    pass
-
-
-def _diag_fit(cand, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray, v: np.ndarray,
-              folds, specs: list[str], n_boot: int, seed: int, refine: int = 0) -> _Tried:
-    """Probe, Gauss-Newton-fit (on all blocks) and judge (held out, fold by fold) one
-    candidate; ``evaluate(specs) -> residual on the base rows`` runs the model. ``refine``:
-    further Gauss-Newton iterations, each with a fresh finite-difference sensitivity at the
-    current point (for the winner, before it is added)."""
-    from pipeline.errors import TrackstiffError
-    from pipeline.lab import diagnose as dg
-
-    n_eval = [0]
-
-    def z_of(x: np.ndarray) -> np.ndarray:
-        try:
-            r = evaluate(tuple([*specs, cand.spec(x)])) * inv_sigma
-        except (TrackstiffError, MemoryError, ValueError, FloatingPointError) as exc:
-            raise _EvalFailedError(f"the model failed at {cand.spec(x)}: {exc}") from None
-        n_eval[0] += 1
-        return np.where(np.isfinite(r), r, z_cur)  # a row it lacks (transient): no change
-
-    def jacobian(x: np.ndarray, z_x: np.ndarray) -> np.ndarray:
-        J = np.empty((z_cur.size, len(cand.knobs)))
-        for i in range(len(cand.knobs)):
-            xp = x.copy()
-            xp[i] = x[i] + cand.x_probe[i] - cand.x_baseline[i]
-            if xp[i] > cand.hi[i]:  # step back from the upper bound instead
-                xp[i] = x[i] - (cand.x_probe[i] - cand.x_baseline[i])
-            J[:, i] = (z_x - z_of(xp)) / (xp[i] - x[i])
-        return J
-
-    def gn_step(em) -> np.ndarray:
-        """One bounded Gauss-Newton step in a trust region of 8 probe steps per parameter."""
-        step = DIAGNOSE_TRUST * np.abs(cand.x_probe - cand.x_baseline)
-        lo, hi = np.maximum(cand.lo, em.x0 - step), np.minimum(cand.hi, em.x0 + step)
-        trial = dg.Emulator(em.r0, em.J, em.x0, lo, hi)
-        return cand.snap(dg.fit_fold(trial, v, np.ones(z_cur.size, bool)))
-
-    if not cand.knobs:
-        z_on = z_of(np.zeros(0))
-        em = dg.Emulator(z_on, np.zeros((z_on.size, 0)), np.zeros(0), np.zeros(0), np.zeros(0))
-        x = np.zeros(0)
-    else:
-        x = cand.x_baseline
-        em = dg.Emulator(z_cur, jacobian(x, z_cur), x, cand.lo, cand.hi)
-        for it in range(DIAGNOSE_GN_STEPS + refine):
-            if it >= DIAGNOSE_GN_STEPS:  # refinement: a fresh sensitivity where we are
-                em = dg.Emulator(em.r0, jacobian(em.x0, em.r0), em.x0, cand.lo, cand.hi)
-            x_new = gn_step(em)
-            if np.allclose(x_new, x, rtol=1e-3, atol=1e-9):
-                if it >= DIAGNOSE_GN_STEPS - 1:
-                    break
-                continue
-            z_new = z_of(x_new)
-            if np.sum(v * z_new ** 2) > np.sum(v * em.r0 ** 2):  # worse: keep the anchor,
-                J = dg.broyden(em.J, x_new - em.x0, em.r0 - z_new)  # learn from the miss
-                em = dg.Emulator(em.r0, J, em.x0, cand.lo, cand.hi)
-                continue
-            J = dg.broyden(em.J, x_new - em.x0, em.r0 - z_new)
-            em = dg.Emulator(z_new, J, x_new, cand.lo, cand.hi)
-            x = x_new
-        # the folds refit on the emulator, which is linear and was built here: within one
-        # probe step of the all-blocks fit (beyond it, e.g. track_damping's weakly identified
-        # exponent, a fold's linear optimum can sit where the model disagrees by 10 %)
-        reach = DIAGNOSE_FOLD_REACH * np.abs(cand.x_probe - cand.x_baseline)
-        em = dg.Emulator(em.r0, em.J, em.x0, np.maximum(cand.lo, em.x0 - reach),
-                         np.minimum(cand.hi, em.x0 + reach), cand.x_baseline)
-    held = dg.heldout(z_cur, em, v, folds)
-    return _Tried(cand, x, em.r0, z_cur - em.r0, held, n_eval[0], em, tuple(specs),
-                  confirmed=not cand.knobs)
-
-
-def _diag_confirm(t: _Tried, evaluate, z_cur: np.ndarray, inv_sigma: np.ndarray,
-                  v: np.ndarray, folds, workers: int = 2) -> _Tried | str:
-    """The held-out verdict from the model itself: each fold's test blocks predicted by a run
-    of the model at that fold's fitted parameters (snapped; the emulator only chose them)."""
-    from pipeline.errors import TrackstiffError
-    from pipeline.lab import diagnose as dg
-
-    if t.confirmed:
-        return t
-    from concurrent.futures import ThreadPoolExecutor
-
-    xs = np.array([t.cand.snap(x) for x in dg.fold_parameters(t.em, v, folds)])
-
-    def run(x: np.ndarray) -> np.ndarray | str:
-        try:
-            r = evaluate(tuple([*t.specs, t.cand.spec(x)])) * inv_sigma
-        except (TrackstiffError, MemoryError, ValueError, FloatingPointError) as exc:
-            return f"the model failed at {t.cand.spec(x)}: {exc}"
-        return np.where(np.isfinite(r), r, z_cur)
-
-    with ThreadPoolExecutor(max_workers=workers) as pool:  # the kernels release the GIL
-        r_fold = list(pool.map(run, xs))
-    failed = [r for r in r_fold if isinstance(r, str)]
-    if failed:
-        return failed[0]
-    n = len(xs)
-    held = dg.heldout(z_cur, t.em, v, folds, x_fold=xs, r_fold=r_fold)
-    import dataclasses
-
-    return dataclasses.replace(t, held=held, evaluations=t.evaluations + n, confirmed=True)
-
-
-def _diag_try(cand, *args, **kwargs) -> _Tried | str:
-    """:func:`_diag_fit`, or the one-line reason the model could not be evaluated."""
-    try:
-        return _diag_fit(cand, *args, **kwargs)
-    except _EvalFailedError as exc:
-        return str(exc)
-
-
-@dataclass
-class _Groups:
-    """The compared sources of a survey: ``index`` per row, ``names``, blocks per row."""
-
-    index: np.ndarray
-    names: list[str]
-    block: np.ndarray
-    n_blocks: int
-
-
-def _diag_groups(res: pl.DataFrame, folds) -> _Groups:
-    names = sorted(res["source"].unique().to_list())
-    index = res["source"].replace_strict(names, list(range(len(names))),
-                                         return_dtype=pl.Int64).to_numpy()
-    return _Groups(index, names, folds.block, int(folds.block.max()) + 1)
-
-
-def _diag_judge(tried: list[_Tried], threshold_pct: float, alpha: float, v: np.ndarray,
-                z_cur: np.ndarray, groups: _Groups, folds, n_boot: int, seed: int,
-                screen: bool = False, local: dict | None = None) -> list[dict]:
-    """Verdicts of one step. Each candidate is judged per compared source (a pass, a
-    validation run) with one block bootstrap shared by all sources: it passes where the
-    reduction on its best source clears ``threshold_pct`` after Holm over every candidate and
-    source, no source gets clearly worse (upper bound below ``-threshold_pct``), the best
-    source's reduction is positive in all folds but one, and no fitted parameter sits on its
-    far bound. Then look-alike pairs (sensitivity columns correlating above
-    ``DIAGNOSE_CORR``) are marked. ``local``: effect -> (rows it is judged on, their
-    ``diagnose.Placebo`` copies); such a candidate's spread comes from its placebo copies
-    instead of the block bootstrap (``diagnose.local_reductions``, docs/lab.md)."""
-    from pipeline.lab import diagnose as dg
-    from pipeline.lab.candidates import separating_run
-
-    G, K = len(groups.names), groups.n_blocks
-    stats_ = []
-    for t in tried:
-        # a local effect (voids) is judged near where it acts, fixed before any fit, so that
-        # it is not drowned by the kilometres it leaves alone; every other on all samples
-        near, placebo = (local or {}).get(t.cand.effect, (None, None))
-        vt = v if near is None else np.where(near, v, 0.0)
-        sb = dg.group_block_sums(vt * z_cur ** 2, groups.block, groups.index, G, K)
-        sa = dg.group_block_sums(vt * t.held.r_after ** 2, groups.block, groups.index, G, K)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            red = np.nan_to_num(dg.reduction_pct(sb.sum(axis=1), sa.sum(axis=1)), nan=0.0)
-            if near is None:
-                boot = np.nan_to_num(dg.bootstrap_reduction(sb, sa, n_boot, seed), nan=0.0)
-            else:
-                # a few short windows are too few blocks to resample: the spread of the
-                # statistic comes from its placebo copies on track without the effect (the
-                # same fit, the same folds), and the true reduction is "observed - copy"
-                null = dg.local_reductions(z_cur, v, t.column, folds, groups.index, G, placebo)
-                boot = red[None, :] - null
-        p = np.array([dg.p_above(boot[np.isfinite(boot[:, g]), g], threshold_pct)
-                      if sb[g].sum() > 0 and np.isfinite(boot[:, g]).any() else 1.0
-                      for g in range(G)])
-        stats_.append((sb, sa, boot, red, p, vt, near))
-    p_all = np.concatenate([st[4] for st in stats_]) if stats_ else np.zeros(0)
-    p_adj_all = dg.holm(p_all).reshape(len(tried), G) if p_all.size else p_all
-    level_all = dg.holm_levels(p_all, alpha).reshape(len(tried), G) if p_all.size else p_all
-    out = []
-    for i, (t, (sb, sa, boot, red, p, vt, near)) in enumerate(zip(tried, stats_, strict=True)):
-        untouched = np.array([sb[h].sum() <= 0 for h in range(G)])
-        g = int(np.lexsort((-red, untouched, p_adj_all[i]))[0])  # best: lowest adjusted p
-        lev = level_all[i, g]
-        finite = np.isfinite(boot[:, g])
-        lo_ci, hi_ci = (np.quantile(boot[finite, g], [lev, 1 - lev]) if finite.any()
-                        else (np.nan, np.nan))
-        worse = [groups.names[h] for h in range(G)
-                 if sb[h].sum() > 0 and np.isfinite(boot[:, h]).any()
-                 and np.nanquantile(boot[:, h], 1 - alpha) < -threshold_pct]
-        on_g = (groups.index == g) & (vt > 0)
-        fold_red = np.array([dg.reduction_pct(np.sum(v[m] * z_cur[m] ** 2),
-                                              np.sum(v[m] * t.held.r_after[m] ** 2))
-                             for m in (folds.test[f] & on_g for f in range(folds.n_folds))
-                             if m.any()])
-        stable = bool(fold_red.size >= 2 and np.sum(fold_red > 0) >= fold_red.size - 1)
-        on_bound = [k.param for k, xv in zip(t.cand.knobs, t.x, strict=True)
-                    if np.isclose(xv, k.hi) and not np.isclose(k.hi, k.baseline)]
-        why = []
-        if screen:
-            # the screen only picks what to confirm with model runs, where the emulator's
-            # folds can err by several % (its fits far from where it was built): a point
-            # estimate above the threshold earns the model runs; every criterion is then
-            # applied to those runs' held-out residuals
-            if not red[g] > threshold_pct:
-                why.append(f"held-out reduction not above {threshold_pct:g} % (screen)")
-        else:
-            if not p_adj_all[i, g] < alpha:
-                why.append(f"held-out reduction not clearly above {threshold_pct:g} %")
-            if worse:
-                why.append(f"clearly worse on {', '.join(worse)}")
-            if not stable:
-                why.append("not stable across folds")
-            if on_bound:
-                why.append(f"fit on the bound of {', '.join(on_bound)} (implausible)")
-            if near is not None:  # a local effect: does its change reach two folds' tests?
-                share = np.array([np.sum(vt[m] * t.column[m] ** 2)
-                                  for m in (folds.test[f] & near for f in range(folds.n_folds))])
-                if share.sum() > 0 and share.max() > 0.9 * share.sum():
-                    why.append("its intervals lie in one fold's blocks: no held-out test "
-                               "(needs intervals in two blocks or more)")
-        if not on_g.any() or not np.any(np.abs(t.column[on_g]) > DIAGNOSE_TOUCH):
-            why = ["its fit changes no prediction (it stays at the baseline)"]
-        out.append({"tried": t, "source": groups.names[g], "group": g,
-                    "p": float(p[g]), "p_holm": float(p_adj_all[i, g]),
-                    "ci": (float(lo_ci), float(hi_ci)), "reduction_pct": float(red[g]),
-                    "rmse_before": float(np.sqrt(sb[g].sum() / vt[on_g].sum()))
-                    if on_g.any() else None,
-                    "rmse_after": float(np.sqrt(sa[g].sum() / vt[on_g].sum()))
-                    if on_g.any() else None,
-                    "touched_pct": float(100.0 * on_g.sum() / max(1, (groups.index == g).sum())),
-                    "combined_pct": t.held.reduction_pct,
-                    "fold_min": float(fold_red.min()) if fold_red.size else None,
-                    "pass": not why, "why": why, "twin": None, "near": near})
-    for a in out:
-        for b in out:
-            if a is b or not (a["pass"] or b["pass"]):
-                continue
-            c = dg.column_correlation(a["tried"].column, b["tried"].column, v)
-            if abs(c) > DIAGNOSE_CORR and b["reduction_pct"] > 0:
-                a["twin"] = (b["tried"].cand.effect, c,
-                             separating_run(a["tried"].cand, b["tried"].cand))
-    return out
-
-
-def _diag_row(j: dict, step: int, threshold_pct: float, res: pl.DataFrame,
-              inv_sigma: np.ndarray, z_before: np.ndarray) -> dict:
-    """The ``diagnosis`` row of a judged candidate (RMSEs of its best source, in noise-floor
-    units; per channel kind in mm and kN over the held-out samples of every source, or of a
-    local candidate over the samples it is judged on: it changes no other)."""
-    t = j["tried"]
-    kind = res["unit"].to_numpy()
-    ok = inv_sigma > 0
-    if j.get("near") is not None:
-        ok = ok & j["near"]
-    rb = np.where(ok, z_before / np.where(ok, inv_sigma, 1.0), np.nan)
-    ra = np.where(ok, t.held.r_after / np.where(ok, inv_sigma, 1.0), np.nan)
-
-    def rms(r: np.ndarray, unit: str) -> float | None:
-        m = (kind == unit) & ok
-        return float(np.sqrt(np.mean(r[m] ** 2))) if m.any() else None
-
-    if j["twin"] is not None:
-        verdict = "not_identifiable"
-        other, c, run = j["twin"]
-        note = (f"looks like {other} on these measurements (sensitivity correlation {c:.2f}); "
-                f"{run} would separate them")
-    elif j["pass"]:
-        verdict, note = "missing", None
-    else:
-        verdict, note = "not_supported", "; ".join(j["why"])
-    part = "" if j["touched_pct"] > 99.5 else f" ({j['touched_pct']:.1f} % of it, near the " \
-        "intervals)"
-    where = f"judged on {j['source']}{part}; all sources together {j['combined_pct']:.1f} %"
-    note = f"{note}; {where}" if note else where
-    if t.note:
-        note = f"{note}; {t.note}"
-    params = {k: (v if np.isfinite(v) else "inf") for k, v in t.cand.params(t.x).items()}
-    return {
-        "step": step, "effect": t.cand.effect, "params": json.dumps(params),
-        "spec": t.cand.spec(t.x), "source": j["source"],
-        "heldout_rmse_before": j["rmse_before"], "heldout_rmse_after": j["rmse_after"],
-        "reduction_pct": j["reduction_pct"], "ci_low_pct": j["ci"][0],
-        "ci_high_pct": j["ci"][1], "p_value": j["p"], "p_holm": j["p_holm"],
-        "threshold_pct": threshold_pct, "combined_reduction_pct": j["combined_pct"],
-        "fold_reduction_min_pct": j["fold_min"],
-        "heldout_rmse_before_h_mm": rms(rb, "mm"), "heldout_rmse_after_h_mm": rms(ra, "mm"),
-        "heldout_rmse_before_Q_kN": rms(rb, "kN"), "heldout_rmse_after_Q_kN": rms(ra, "kN"),
-        "verdict": verdict, "note": note, "evaluations": t.evaluations,
-    }
-
-
-def _unavailable_row(cand, step: int, threshold_pct: float, lacking: list[str]) -> dict:
-    what = {"geometry": "a geometry run", "load_channels": "load channels in the deflection log",
-            "void_intervals": "void intervals ([trackstiff.void] in survey.toml)",
-            "wheel_loads": "wheel loads (a validation run, or load channels in the "
-                           "deflection log)", "passes": "an extra pass"}
-    return {"step": step, "effect": cand.effect, "params": "{}", "spec": cand.effect,
-            "threshold_pct": threshold_pct, "verdict": "not_supported", "evaluations": 0,
-            "note": "not tried: needs " + ", ".join(what[n] for n in lacking)}
-
 
 def _diag_covariates(work: Path, res: pl.DataFrame) -> dict[str, np.ndarray]:
     """Covariates of the residual rows for the signature: main-run deflection, stiffness and
@@ -1783,20 +1625,21 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
                   candidates: tuple[str, ...] | None = None,
                   progress: Callable[[str], None] | None = None) -> dict:
     """Which catalogue effects the model run of ``work_dir`` (after ``compare_step`` with
-    ``options``) lacks, by held-out error reduction (``pipeline.lab.diagnose``, docs/lab.md).
+    ``options``) lacks, by held-out error reduction (``pipeline.lab``, docs/lab.md).
 
-    Forward-stepwise: every candidate is fitted (with the stiffness re-inverted when it acts
-    on the inversion) on the fit blocks of each fold and judged on the held-out blocks; the
-    best that passes (Holm-corrected bootstrap bound above ``threshold_pct``, stable across
-    folds, plausible parameters, no look-alike) is added and the rest are tried again. Writes
-    ``work/derived/diagnosis.parquet`` (``schemas.warehouse.DIAGNOSIS``) and
-    ``work/diagnosis.json``; returns the summary (``rows`` as in the table). ``candidates``:
-    the effect names to try (default: every catalogue effect the model lacks)."""
+    This step gathers the base residuals, the survey's offer and the model runs
+    (:func:`diagnose_evaluate`); ``pipeline.lab.stepwise.ForwardStepwise`` does the
+    statistics. Writes ``work/derived/diagnosis.parquet`` (``schemas.warehouse.DIAGNOSIS``)
+    and ``work/diagnosis.json``; returns the summary (``rows`` as in the table).
+    ``candidates``: the effect names to try (default: every catalogue effect the model
+    lacks)."""
     import time
-    from concurrent.futures import ThreadPoolExecutor
 
     from pipeline.lab import diagnose as dg
     from pipeline.lab.candidates import catalogue
+    from pipeline.lab.judge import CORR_NOT_IDENTIFIABLE
+    from pipeline.lab.stepwise import Baseline, ForwardStepwise, lab_conclusion
+    from pipeline.lab.structure import describe as describe_structure
 
     t0 = time.perf_counter()
     say = progress or (lambda _msg: None)
@@ -1807,153 +1650,66 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     if not res_path.exists() or not (work / "compare.json").exists():
         raise SurveyError(work, "no compare of this model run yet (run the chain first)")
     cmp = json.loads((work / "compare.json").read_text())
-    base = pl.read_parquet(res_path).select("source", "channel", "unit", "rail", "milepost",
-                                            "measured", "predicted", "residual")
-    if base.height < 100:
+    res = pl.read_parquet(res_path).select("source", "channel", "unit", "rail", "milepost",
+                                           "measured", "predicted", "residual")
+    if res.height < 100:
         raise SurveyError(work, "too few compared samples to diagnose (no passes or "
                           "validation runs?)")
-    floors = dg.channel_floors(base)
-    inv_sigma, v = dg.standardise(base, floors)
-    span_m = float(base["milepost"].max() - base["milepost"].min()) * M_PER_MI
-    block_m, buffer_m = dg.choose_blocks(base, span_m, n_folds)
-    folds = dg.fold_masks(base["milepost"].to_numpy(), block_m, buffer_m, n_folds)
-    groups = _diag_groups(base, folds)
+    base = Baseline.of(res, n_folds)
     vehicle = read_vehicle_toml(folder.vehicle_toml)
-    have = _survey_has(folder, work, base)
-    local = {}  # effect -> the rows it is judged on (local effects only)
-    if "void_intervals" in have:
-        reach = VOID_REACH_M / M_PER_MI
-        spans = [(lo - reach, hi + reach)
-                 for lo, hi in _void_intervals(folder, make_effects(["void"])[0])]
-        near = _inside(base["milepost"].to_numpy(), spans)
-        channel_id = base.select(pl.struct("source", "channel").rank("dense")
-                                 ).to_series().to_numpy()
-        local["void"] = (near, dg.placebo_shifts(base["milepost"].to_numpy(), channel_id, near))
-    current = [e for e in options.effects]
-    present = {parse_name(e) for e in current}
-    remaining = [c for c in catalogue(vehicle.c_t, vehicle.c_s) if c.effect not in present
-                 and (candidates is None or c.effect in candidates)]
+    have = _survey_has(folder, work, res)
+    hints = (_void_intervals(folder, make_effects(["void"])[0])
+             if "void_intervals" in have else [])
+    present = {parse_name(e) for e in options.effects}
+    tried = [c for c in catalogue(vehicle.c_t, vehicle.c_s) if c.effect not in present
+             and (candidates is None or c.effect in candidates)]
 
     def evaluate(specs: tuple[str, ...]) -> np.ndarray:
-        return _diag_on_rows(base, diagnose_evaluate(survey_dir, work, options, specs))
+        return _diag_on_rows(res, diagnose_evaluate(survey_dir, work, options, specs))
 
-    z = base["residual"].to_numpy() * inv_sigma
-    z0 = z
-    rows: list[dict] = []
-    steps: list[dict] = []
-    n_eval = 0
-    for step in range(max_steps):
-        usable = [c for c in remaining if all(n in have for n in c.needs)]
-        rows += [_unavailable_row(c, step, threshold_pct, [n for n in c.needs if n not in have])
-                 for c in remaining if c not in usable and step == 0]
-        if not usable:
-            break
-        say(f"step {step}: trying {', '.join(c.effect for c in usable)}")
-        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-            outcome = list(pool.map(lambda c, zc=z, cur=tuple(current): _diag_try(
-                c, evaluate, zc, inv_sigma, v, folds, list(cur), n_boot, seed), usable))
-        tried = [t for t in outcome if isinstance(t, _Tried)]
-        n_eval += sum(t.evaluations for t in tried)
-        judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed,
-                             screen=True, local=local)
-        # the screen's passers: refine (fresh sensitivities), then confirm with model runs at
-        # every fold's fitted parameters, and judge the step again on those
-        passers = [j["tried"] for j in judged if j["pass"]]
-        if passers:
-            def confirm(t: _Tried, zc=z, cur=tuple(current)) -> _Tried | str:
-                if t.cand.knobs:
-                    fine = _diag_try(t.cand, evaluate, zc, inv_sigma, v, folds, list(cur),
-                                     n_boot, seed, refine=DIAGNOSE_REFINE)
-                    t = fine if isinstance(fine, _Tried) else t
-                return _diag_confirm(t, evaluate, zc, inv_sigma, v, folds, workers)
+    def localise(cand, z, current):
+        return _localise_void(cand, z, current, res, base, evaluate, hints)
 
-            # largest screened reduction first; once a confirmed passer explains more than
-            # the next one's screen says it could, the rest wait for the next step (where
-            # they are tried again on the improved model): model runs only for what can win
-            swap: dict[int, _Tried] = {}
-            deferred: set[int] = set()
-            best = None
-            ordered = sorted(passers, key=lambda t: -t.held.reduction_pct)
-            for i, t in enumerate(ordered):
-                if best is not None and t.held.reduction_pct <= best:
-                    deferred = {id(u) for u in ordered[i:]}
-                    break
-                c = confirm(t)
-                if isinstance(c, str):
-                    t.note = c
-                    continue
-                n_eval += c.evaluations - t.evaluations
-                swap[id(t)] = c
-                now = _diag_judge([swap.get(id(u), u) for u in tried], threshold_pct, alpha,
-                                  v, z, groups, folds, n_boot, seed, local=local)
-                if any(j["tried"] is c and j["pass"] for j in now):
-                    best = max(best if best is not None else -np.inf, c.held.reduction_pct)
-            tried = [swap.get(id(t), t) for t in tried]
-            deferred_ids = deferred
-        else:
-            deferred_ids = set()
-        judged = _diag_judge(tried, threshold_pct, alpha, v, z, groups, folds, n_boot, seed,
-                             local=local)
-        for j in judged:
-            if j["pass"] and not j["tried"].confirmed:
-                j["pass"] = False
-                j["why"].append(
-                    "not confirmed: a larger effect was added first in this step"
-                    if id(j["tried"]) in deferred_ids else "could not be confirmed by model runs")
-        step_rows = [_diag_row(j, step, threshold_pct, base, inv_sigma, z) for j in judged]
-        step_rows += [{**_unavailable_row(c, step, threshold_pct, []), "note": why}
-                      for c, why in zip(usable, outcome, strict=True) if isinstance(why, str)]
-        winners = [(r, j) for r, j in zip(step_rows, judged, strict=False)
-                   if r["verdict"] == "missing"]
-        steps.append({"step": step, "effects": list(current),
-                      "heldout_rmse": dg.combined_rmse(z, v),
-                      "tried": [r["effect"] for r in step_rows]})
-        # a candidate's row is from the latest step that tried it (winners are not retried)
-        rows = [r for r in rows if r["effect"] not in {s["effect"] for s in step_rows}
-                ] + step_rows
-        if not winners:
-            break
-        best_row, best = max(winners, key=lambda rj: rj[0]["combined_reduction_pct"])
-        say(f"step {step}: {best_row['effect']} missing ({best_row['reduction_pct']:.1f} %)")
-        current.append(best_row["spec"])
-        z = best["tried"].z_fit
-        remaining = [c for c in remaining if c.effect != best_row["effect"]]
+    lab = ForwardStepwise(threshold_pct, alpha, n_boot, max_steps, seed, workers)
+    out = lab.run(base, evaluate, tried, have, list(options.effects), localise, say)
+    rows, z, v, inv_sigma = out.rows, out.z_final, base.v, base.inv_sigma
     created = dt.datetime.now(dt.UTC)
     run_id = cmp["model_run_id"]
-    order = {"missing": 0, "not_identifiable": 1, "not_supported": 2}
-    rows = sorted(rows, key=lambda r: (order[r["verdict"]], r["step"] if r["verdict"] ==
-                                       "missing" else 0, -(r.get("reduction_pct") or -1e9)))
-    added = [r["spec"] for r in rows if r["verdict"] == "missing"]
+    added = out.added
     r_final = np.where(inv_sigma > 0, z / np.where(inv_sigma > 0, inv_sigma, 1.0), np.nan)
-    final = base.with_columns(residual=pl.Series(r_final))
+    final = res.with_columns(residual=pl.Series(r_final))
     floors_final = dg.channel_floors(final)
     inv_final, _ = dg.standardise(final, floors_final)
-    signature = dg.structure_signature(base, np.nan_to_num(r_final * inv_final),
-                                       _diag_covariates(work, base))
-    structure = {s: sig for s, sig in signature.items()
-                 if sig["rms_noise_units"] > 1.25 and (sig["ljung_box_p"] or 1) < 1e-3}
+    z_final = np.nan_to_num(r_final * inv_final)
+    signature = dg.structure_signature(res, z_final, _diag_covariates(work, res))
+    unexplained = describe_structure(res, z_final)
+    conclusion = lab_conclusion(added, unexplained)
     frame = wh.DIAGNOSIS.conform(pl.DataFrame(rows, infer_schema_length=None).with_columns(
         survey_id=pl.lit(cfg.survey_id), line_id=pl.lit(cfg.line_id),
         model_run_id=pl.lit(run_id), created_at=pl.lit(created)))
-    frame.write_parquet(work / "derived" / "diagnosis.parquet")
+    with _new_file(work / "derived" / "diagnosis.parquet") as tmp:
+        frame.write_parquet(tmp)
     summary = {
         "model_run_id": run_id, "survey_id": cfg.survey_id, "effects": list(options.effects),
         "missing": added, "rows": [{k: r.get(k) for k in frame.columns if k not in (
             "survey_id", "line_id", "created_at")} | {"evaluations": r.get("evaluations")}
             for r in rows],
-        "conclusion": ("missing: " + ", ".join(added)) if added else "no missing effect detected",
+        "conclusion": conclusion,
         # the floor of the final model's residual: structure the baseline missed can reach
         # into the metre scale (a rail profile's short waves) and inflate its floor
         "noise_floor": floors_final.to_dicts(),
-        "noise_floor_baseline": floors.to_dicts(),
-        "heldout_rmse_baseline": dg.combined_rmse(z0, v),
+        "noise_floor_baseline": base.floors.to_dicts(),
+        "heldout_rmse_baseline": dg.combined_rmse(base.z, v),
         "heldout_rmse_final": dg.combined_rmse(z, v),
-        "steps": steps, "unexplained_structure": structure, "signature": signature,
-        "folds": {"n_folds": n_folds, "block_m": block_m, "buffer_m": buffer_m,
-                  "n_blocks": int(folds.block.max()) + 1},
+        "steps": out.steps, "unexplained": unexplained,
+        "unexplained_structure": {e["source"]: e for e in unexplained}, "signature": signature,
+        "located": out.located,
+        "folds": {"n_folds": n_folds, "block_m": base.folds.block_m,
+                  "buffer_m": base.folds.buffer_m,
+                  "n_blocks": int(base.folds.block.max()) + 1},
         "settings": {"threshold_pct": threshold_pct, "alpha": alpha, "n_boot": n_boot,
-                     "corr_not_identifiable": DIAGNOSE_CORR},
-        "evaluations": n_eval, "seconds": round(time.perf_counter() - t0, 2),
+                     "corr_not_identifiable": CORR_NOT_IDENTIFIABLE},
+        "evaluations": out.evaluations, "seconds": round(time.perf_counter() - t0, 2),
         "created_at": created.isoformat(),
     }
     _write_json(work / "diagnosis.json", summary)

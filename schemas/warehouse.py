@@ -311,8 +311,10 @@ DIAGNOSIS = Table(
                description="held-out RMSE of the validation wheel loads before"),
         Column("heldout_rmse_after_Q_kN", unit="kN", nullable=True,
                description="held-out RMSE of the validation wheel loads after"),
-        Column("verdict", dtype="str", allowed=("missing", "not_supported", "not_identifiable"),
-               description="missing | not_supported | not_identifiable"),
+        Column("verdict", dtype="str",
+               allowed=("missing", "not_supported", "not_identifiable", "not_tried"),
+               description="missing | not_supported | not_identifiable | not_tried (the "
+               "survey lacks what it needs, or its model run failed: see note)"),
         Column("note", dtype="str", nullable=True,
                description="why: failed test, look-alike candidate and the run that would "
                "separate them, or what the survey lacks"),

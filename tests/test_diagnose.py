@@ -171,8 +171,9 @@ def test_hidden_rail_profile_is_found_and_its_error_falls(tmp_path):
     assert rows["dynamic_load"]["verdict"] == "not_supported"
     # without wheel loads compared (no validation run, no ride of the main run's car) the
     # damping candidates cannot be tried, and say so
-    assert rows["track_damping"]["note"] == ("not tried: needs wheel loads (a validation run, "
-                                             "or load channels in the deflection log)")
+    assert rows["track_damping"]["verdict"] == "not_tried"
+    assert rows["track_damping"]["note"] == ("needs wheel loads (a validation run, or load "
+                                             "channels in the deflection log)")
     # added, the passes' held-out h error falls by half or to within 1.25x the noise floor
     before = rows["rail_profile"]["heldout_rmse_before_h_mm"]
     after = rows["rail_profile"]["heldout_rmse_after_h_mm"]
@@ -214,8 +215,10 @@ def test_cli_diagnoses_a_published_survey_and_publishes_the_rows(tmp_path, capsy
     chain.SurveyChain(simulate=False).run(root, work, wh_dir)
     assert main(["diagnose", "SYN-13-rail_profile", "--warehouse", str(wh_dir), "--json",
                  "--candidates", "rail_profile,dynamic_load"]) == 0
-    rows = json.loads(capsys.readouterr().out)
+    out = json.loads(capsys.readouterr().out)
+    rows = out["candidates"]
     assert [r["effect"] for r in rows if r["verdict"] == "missing"] == ["rail_profile"]
+    assert out["survey_id"] == "SYN-13-rail_profile" and "rail_profile" in out["conclusion"]
     con = connect_readonly(wh_dir)
     seen = con.sql("select effect, verdict from diagnosis order by effect").fetchall()
     assert ("rail_profile", "missing") in seen and len(seen) == len(rows)

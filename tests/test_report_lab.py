@@ -189,7 +189,7 @@ def test_without_a_diagnosis_the_sections_say_how_to_make_one(built):
     assert _sql(built["wh"], "select count(*) from diagnosis where survey_id = $1",
                 [SURVEY])[0][0] == 0
     for sid in ("diagnosis", "added-variable"):
-        assert f"No diagnosis yet: run trackstiff diagnose {SURVEY}" in _text(built["text"], sid)
+        assert f"not diagnosed yet: run trackstiff diagnose {SURVEY}" in _text(built["text"], sid)
     assert not built["page"].images.get("diagnosis")
     # a warehouse made before the diagnosis view existed: no view, the same note
     src = rd.ReportSource(duckdb.connect(), Path("."), SURVEY)

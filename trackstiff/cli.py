@@ -64,7 +64,28 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_FAILED
     res = state.result()
     _say(f"{res['survey_id']}: {res['status']} -> {args.warehouse}")
+    _record_lab(args.warehouse, res["survey_id"], res.get("key"), "run")
     return 0
+
+
+def _record_lab(warehouse: Path, survey_id: str, key: str | None, kind: str) -> dict | None:
+    """Append the compare of the model run ``key`` to the survey's lab history (every run,
+    compare and diagnose does: ``pipeline.lab.history``); returns the record."""
+    import json
+
+    import polars as pl
+
+    from pipeline.lab import history
+
+    if not key:
+        return None
+    work = Path(warehouse).resolve() / "_work" / survey_id / key[:16]
+    cmp_path, res_path = work / "compare.json", work / "derived" / "residuals.parquet"
+    if not cmp_path.exists() or not res_path.exists():
+        return None
+    rec = history.compare_record(kind, json.loads(cmp_path.read_text()),
+                                 pl.read_parquet(res_path))
+    return history.append(warehouse, survey_id, rec)
 
 
 def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str]) -> int:
@@ -91,6 +112,7 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
             else:
                 n_done += 1
                 _say(f"{r['survey_id']}: {r['status']}")
+                _record_lab(warehouse, r["survey_id"], r.get("key"), "run")
     _say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
          f"in {time.perf_counter() - t0:.1f} s")
     return EXIT_FAILED if n_failed else 0
@@ -218,7 +240,32 @@ def cmd_compare(args: argparse.Namespace) -> int:
     res = state.result()
     cmp = json.loads((work_root / res["key"][:16] / "compare.json").read_text())
     _print_compare(cmp, effects)
+    _record_lab(args.warehouse, args.survey_id, res["key"], "compare")
+    _print_change(args.warehouse, args.survey_id)
     return 0
+
+
+def _print_change(warehouse: Path, survey_id: str) -> None:
+    """Previous against current RMSE per source and channel, beside the noise floor, from
+    the survey's lab history."""
+    import polars as pl
+
+    from pipeline.lab import history
+
+    hist = history.read(warehouse, survey_id)
+    if hist.damaged_lines:
+        _say(f"note: lab history lines {hist.damaged_lines} are damaged and left out")
+    previous, current = history.previous_and_current(hist)
+    if current is None or not current["sources"]:
+        return
+    table = history.change_table(previous, current)
+    what = (f"previous ({previous['kind']} {previous['created_at'][:19]}, effects "
+            f"{', '.join(previous.get('specs') or []) or 'none'})" if previous
+            else "no previous compare in the lab history")
+    _say(f"Against {what}:")
+    with pl.Config(tbl_rows=60, tbl_hide_dataframe_shape=True, float_precision=3,
+                   tbl_width_chars=140, fmt_str_lengths=40):
+        print(table)
 
 
 def _print_compare(cmp: dict, effects: list[str]) -> None:
@@ -335,8 +382,15 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     publish(warehouse, staged["survey_id"], staged["line_id"], staged["tables"],
             key=staged["key"], content_sha256=staged["content_sha256"],
             source_dir=staged["source_dir"])
+    from pipeline.lab import history
+
+    history.append(warehouse, args.survey_id, history.diagnose_record(summary))
     if args.json:
-        sys.stdout.write(json.dumps(summary["rows"], default=str) + "\n")
+        out = {"survey_id": args.survey_id, "model_run_id": summary["model_run_id"],
+               "conclusion": summary["conclusion"], "candidates": summary["rows"],
+               "unexplained": summary["unexplained"], "located": summary["located"],
+               "steps": _steps_with_history(warehouse, args.survey_id, summary)}
+        sys.stdout.write(json.dumps(out, default=str) + "\n")
         return 0
     _say(f"{args.survey_id} ({summary['model_run_id']}, effects: "
          f"{', '.join(summary['effects']) or 'none'}): {summary['conclusion']}")
@@ -348,17 +402,31 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     _say("noise floor: " + ", ".join(
         f"{n['source'].split('/')[0]} {n['channel']} {n['noise_floor']:.3g} {n['unit']}"
         for n in summary["noise_floor"]))
-    for source, sig in summary["unexplained_structure"].items():
-        where = ", ".join(f"{w['milepost_start']:.3f}-{w['milepost_end']:.3f}"
-                          for w in sig["worst_stretches"][:3])
-        corr = ", ".join(f"{k} {v:+.2f}" for k, v in sig["correlation"].items()
-                         if v is not None)
-        _say(f"unexplained structure in {source}: RMS {sig['rms_noise_units']:.2f} x floor, "
-             f"worst at mileposts {where}; spectral peak {sig['peak_wavelength_m'] or 0:.0f} m;"
-             f" correlation {corr}")
+    from pipeline.lab.structure import sentence
+
+    for entry in summary["unexplained"]:
+        _say(sentence(entry))
+    for effect, rec in summary.get("located", {}).items():
+        for v in rec.get("intervals", []):
+            what = ("survey.toml hint" if v.get("hint") else
+                    f"{v['length_m']:.0f} m, {v['rail']}, statistic {v['z']:.1f}, found "
+                    f"without {len(v['found_without'])} run/rail group(s)")
+            _say(f"{effect} located at mileposts {v['milepost_start']:.5f}-"
+                 f"{v['milepost_end']:.5f} ({what})")
     _say(f"({summary['evaluations']} model evaluations in {summary['seconds']:.0f} s; rows in "
          f"the diagnosis view of {args.warehouse})")
     return 0
+
+
+def _steps_with_history(warehouse: Path, survey_id: str, summary: dict) -> dict:
+    """The staircase: this diagnosis's forward steps (held-out RMSE, noise-floor units) and
+    the survey's lab history of model runs (RMS per source, noise-floor units)."""
+    from pipeline.lab import history
+
+    hist = history.read(warehouse, survey_id)
+    return {"diagnosis": summary["steps"],
+            "history": history.staircase(hist).to_dicts(),
+            "damaged_history_lines": hist.damaged_lines}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -16,22 +16,31 @@ from pipeline.errors import SurveyError
 
 @register
 class DynamicLoad(Effect):
-    """``P`` is the measuring wheel's actual load: the logged ``load_*_kN`` where present."""
+    """``P`` is the measuring wheel's actual load, not the nominal one: the logged
+    ``load_*_kN`` where the log has them, else the deflection car ridden over the current
+    stiffness estimate, iterated to a fixed point (physics.md section 3; the chain's invert
+    step rides, ``pipeline.chain.ridden_main_loads``, and hands the loads over in
+    ``ctx.ridden_wheel_load_kN``). ``iterations``: rides at most (0: the nominal load)."""
 
     name = "dynamic_load"
     acts_on = ("inversion",)
-    params = (Param("iterations", "", 3, 0, (0, 20), "fixed-point iterations when simulated"),)
-    description = "measuring-wheel load from the log instead of the nominal load"
+    params = (Param("iterations", "", 3, 0, (0, 20), "fixed-point rides without load channels"),)
+    description = "measuring-wheel load from the log, or ridden to a fixed point"
 
     def wheel_load_kN(self, ctx: Any, rail: str, P_kN: np.ndarray) -> np.ndarray:
         col = f"load_{'left' if rail == 'L' else 'right'}_kN"
         frame = ctx.deflection
-        if col not in frame.columns or frame[col].null_count() == frame.height:
+        if col in frame.columns and frame[col].null_count() < frame.height:
+            measured = frame[col].to_numpy().astype(float)
+            return np.where(np.isfinite(measured), measured, P_kN)
+        ridden = getattr(ctx, "ridden_wheel_load_kN", None)
+        if ridden is None:
             raise SurveyError(ctx.deflection_file,
-                              f"dynamic_load: no {col} in the log (simulated loads come with "
-                              "the vehicle simulation)")
-        measured = frame[col].to_numpy().astype(float)
-        return np.where(np.isfinite(measured), measured, P_kN)
+                              f"dynamic_load: no {col} in the log and no ridden load here")
+        if rail not in ridden:  # before the first ride: the nominal load
+            return P_kN
+        P = np.asarray(ridden[rail], dtype=float)
+        return np.where(np.isfinite(P), P, P_kN)
 
 
 @register
@@ -97,6 +106,9 @@ class Void(Effect):
     params = (
         Param("g_mm", "mm", 1.5, 0.0, (0.0, 10.0), "gap under the hanging ties"),
         Param("alpha", "", 0.2, 1.0, (0.0, 1.0), "stiffness fraction before the gap closes"),
+        Param("edge_m", "m", 1.0, None, (0.0, 3.0), "length over which the gap sets in at "
+              "each end of an interval in the wheels' spring law (Gaussian, 1 m like KE(x); "
+              "0: abrupt)"),
     )
     description = "hanging ties: soft until a gap closes"
 
@@ -143,7 +155,7 @@ class Void(Effect):
 
     def simulation_params(self) -> dict[str, Any]:
         return {"contact_law": "void", "g_mm": self["g_mm"], "alpha": self["alpha"],
-                "intervals": self.intervals}
+                "edge_m": self["edge_m"], "intervals": self.intervals}
 
     # The inversion side inside the intervals (adjust_inversion, called by the chain's invert
     # step): the main run's yr there is the hanging-tie basin's, so the modulus is found

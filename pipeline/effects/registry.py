@@ -61,7 +61,11 @@ class Effect:
                 )
         self.values: dict[str, float] = {}
         for p in self.params:
-            v = float(values.get(p.name, p.default))
+            given = values.get(p.name, p.default)
+            if isinstance(given, bool) or not isinstance(given, (int, float)):
+                raise TrackstiffError(f"effect {self.name!r}: {p.name} = {given!r} is not a "
+                                      "number")
+            v = float(given)
             lo, hi = p.bounds
             if not lo <= v <= hi:
                 raise TrackstiffError(
@@ -164,22 +168,57 @@ def module_sha256(path: str) -> str:
     return hashlib.sha256(file.read_bytes()).hexdigest()
 
 
-def parse_spec(spec: str) -> tuple[str, dict[str, float]]:
-    """``"name"``, ``"name:k=v,k=v"`` or ``"name=k=v,k=v"`` -> (name, {k: v})."""
-    m = re.fullmatch(r"\s*([A-Za-z_][\w.]*)\s*(?:[:=](.*))?", spec)
+def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"name"``, ``"name:k=v,k=v"`` or ``"name=k=v,k=v"`` -> (name, {k: v}).
+
+    A value is a number, or a JSON list of numbers or of lists of numbers (an effect that
+    takes one, e.g. ``void:alpha=0.2,intervals=[[12.301,12.303,1.5,1.2]]``); commas inside
+    brackets belong to the list."""
+    m = re.fullmatch(r"\s*([A-Za-z_][\w.]*)\s*(?:[:=](.*))?", spec, flags=re.S)
     if m is None:
         raise TrackstiffError(f"effect {spec!r}: expected name or name:key=value,...")
     name, rest = m.group(1), m.group(2) or ""
-    params: dict[str, float] = {}
-    for item in filter(None, (s.strip() for s in rest.replace(";", ",").split(","))):
+    params: dict[str, Any] = {}
+    for item in filter(None, (s.strip() for s in _split_top(rest))):
         key, eq, value = item.partition("=")
         try:
             if not eq:
                 raise ValueError
-            params[key.strip()] = float(value)
+            params[key.strip()] = _spec_value(value.strip())
         except ValueError:
-            raise TrackstiffError(f"effect {name!r}: {item!r} is not key=number") from None
+            raise TrackstiffError(f"effect {name!r}: {item!r} is not key=number "
+                                  "(or key=[list of numbers])") from None
     return name, params
+
+
+def _split_top(text: str) -> list[str]:
+    """``text`` split at the commas and semicolons outside brackets."""
+    parts, depth, cur = [], 0, []
+    for ch in text:
+        depth += (ch == "[") - (ch == "]")
+        if ch in ",;" and depth == 0:
+            parts.append("".join(cur))
+            cur = []
+        else:
+            cur.append(ch)
+    parts.append("".join(cur))
+    return parts
+
+
+def _spec_value(text: str) -> float | list:
+    if not text.startswith("["):
+        return float(text)
+    import json
+
+    value = json.loads(text)
+
+    def numbers(v: Any) -> bool:
+        return (isinstance(v, (int, float)) and not isinstance(v, bool)) or (
+            isinstance(v, list) and all(numbers(x) for x in v))
+
+    if not isinstance(value, list) or not numbers(value):
+        raise ValueError(text)
+    return value
 
 
 def make_effects(specs: list[str] | tuple[str, ...], modules: tuple[str, ...] = ()) -> list[Effect]:

@@ -48,8 +48,8 @@ class Candidate:
     """A catalogue effect as the diagnosis tries it.
 
     ``fixed``: parameters held at a value; ``needs``: what the survey must have (``geometry``,
-    ``load_channels``, ``void_intervals``, ``wheel_loads`` (a validation run or the main
-    run's load channels), ``passes``); ``varies_with``: what its
+    ``load_channels``, ``wheel_loads`` (a validation run or the main run's load channels),
+    ``passes``); ``varies_with``: what its
     correction depends on (``load``, ``speed``, ``position``, ``deflection``, ``locality``),
     used to say which extra run would separate two look-alike candidates."""
 
@@ -59,6 +59,8 @@ class Candidate:
     needs: tuple[str, ...] = ()
     varies_with: tuple[str, ...] = ()
     channels: tuple[str, ...] = ("h", "Q")  # channel kinds it can change
+    local: bool = False  # acts over a few located stretches (voids): judged near them only
+    extra: str = ""  # spec text after the parameters (a located void's intervals)
 
     @property
     def x_baseline(self) -> np.ndarray:
@@ -96,9 +98,9 @@ class Candidate:
     def spec(self, x: np.ndarray) -> str:
         """The effect spec string (``pipeline.effects.parse_spec``) at ``x``."""
         p = self.params(x)
-        if not p:
-            return self.effect
-        return self.effect + ":" + ",".join(f"{k}={_num(v)}" for k, v in sorted(p.items()))
+        items = [f"{k}={_num(v)}" for k, v in sorted(p.items())] + ([self.extra]
+                                                                    if self.extra else [])
+        return self.effect + (":" + ",".join(items) if items else "")
 
 
 def _num(v: float) -> str:
@@ -111,14 +113,13 @@ def catalogue(c_t_Ns_per_m: float = 6.0e4, c_s_Ns_per_m: float = 4.0e4) -> list[
     return [
         Candidate("rail_profile", needs=("geometry",), varies_with=("position",),
                   channels=("h", "Q")),
-        Candidate("dynamic_load", needs=("load_channels",), varies_with=("load", "speed"),
+        Candidate("dynamic_load", varies_with=("load", "speed"),
                   channels=("h", "Q")),
         Candidate("cubic_foundation",
                   (Knob("y_c_mm", "mm", 0.0, 1 / 5.0 ** 2, 0.0, 1 / 1.5 ** 2, "inv_sq"),),
                   varies_with=("load", "deflection"), channels=("h", "Q")),
         Candidate("void", (Knob("g_mm", "mm", 0.0, 1.0, 0.0, 10.0),), fixed={"alpha": 0.2},
-                  needs=("void_intervals",), varies_with=("load", "locality"),
-                  channels=("Q",)),
+                  varies_with=("load", "locality"), channels=("h", "Q"), local=True),
         Candidate("track_damping",
                   (Knob("c_t0", "N s/m", c_t_Ns_per_m / 1e4, 1.5 * c_t_Ns_per_m / 1e4, 0.0,
                         100.0, scale=1e4),

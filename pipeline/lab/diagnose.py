@@ -479,10 +479,16 @@ def spectral_peak(x: np.ndarray, spacing_m: float = 1.0) -> dict:
     far the peak stands above the spectrum's median (ratio)."""
     if x.size < 64:
         return {"peak_wavelength_m": None, "peak_ratio": None}
-    f, pxx = signal.welch(x - x.mean(), fs=1.0 / spacing_m, nperseg=min(1024, x.size // 4))
+    f, pxx = signal.welch(x - x.mean(), fs=1.0 / spacing_m, nperseg=min(4096, x.size // 4))
     f, pxx = f[1:], pxx[1:]
     i = int(np.argmax(pxx))
-    return {"peak_wavelength_m": float(1.0 / f[i]),
+    fi = f[i]
+    if 0 < i < f.size - 1 and np.all(pxx[i - 1:i + 2] > 0):  # parabola through the log power
+        a, b, c = np.log(pxx[i - 1:i + 2])  # of the peak and its neighbours: between bins
+        den = a - 2 * b + c
+        if den < 0:
+            fi = f[i] + 0.5 * (a - c) / den * (f[1] - f[0])
+    return {"peak_wavelength_m": float(1.0 / fi),
             "peak_ratio": float(pxx[i] / max(np.median(pxx), 1e-300))}
 
 

@@ -226,8 +226,12 @@ def model_fit_step(ctx: ReportContext) -> h.Section:
 
 
 def diagnosis_step(ctx: ReportContext) -> h.Section:
+    from pipeline.lab import history
+
+    done = history.read(ctx.src.warehouse, ctx.survey["survey_id"]).of_kind("diagnose")
     return rlab.diagnosis_section(ctx.diagnosis, ctx.survey["survey_id"],
-                                  current_run_id=ctx.current_compare_id, dpi=ctx.options.dpi)
+                                  current_run_id=ctx.current_compare_id, dpi=ctx.options.dpi,
+                                  last=done[-1] if done else None)
 
 
 def added_variable_step(ctx: ReportContext) -> h.Section:
@@ -238,7 +242,13 @@ def added_variable_step(ctx: ReportContext) -> h.Section:
 
 
 def error_history_step(ctx: ReportContext) -> h.Section:
-    return rlab.error_history_section(ctx.runs, ctx.survey["survey_id"],
+    """The staircase from the survey's lab history (every run, compare and diagnose, kept
+    across re-publications); from the published model runs when there is none yet."""
+    from pipeline.lab import history
+
+    hist = history.read(ctx.src.warehouse, ctx.survey["survey_id"])
+    runs = rlab.history_runs(hist.records) if hist.of_kind("run", "compare") else ctx.runs
+    return rlab.error_history_section(runs, ctx.survey["survey_id"],
                                       current_run_id=ctx.current_compare_id,
                                       dpi=ctx.options.dpi)
 

@@ -21,6 +21,7 @@ predicted, residual``; mileposts in mi, h in mm, loads in kN); ``runs`` is ``mod
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
 import textwrap
@@ -348,18 +349,29 @@ DIAGNOSIS_COLUMNS = (
 )
 
 
-def no_diagnosis_note(survey_id: str) -> str:
-    return h.paragraph(f"No diagnosis yet: run <code>trackstiff diagnose {h.esc(survey_id)}"
-                       "</code>.", note=True)
+def no_diagnosis_note(survey_id: str, last: dict | None = None) -> str:
+    """How to diagnose this model run; the lab history's latest diagnosis, if any, of an
+    earlier model run (``last``: its ``diagnose`` record)."""
+    out = h.paragraph(f"This model run is not diagnosed yet: run <code>trackstiff diagnose "
+                      f"{h.esc(survey_id)}</code>.", note=True)
+    if last is not None:
+        specs = ", ".join(last.get("specs") or []) or "none"
+        out += h.paragraph(
+            f"The latest diagnosis in the lab history ({h.esc(last['created_at'][:19])} UTC, "
+            f"of model run <code>{h.esc(last.get('model_run_id') or '')}</code>, effects "
+            f"{h.esc(specs)}) concluded: {h.esc(last.get('conclusion') or '')}")
+    return out
 
 
 def diagnosis_section(diag: pl.DataFrame | None, survey_id: str, *,
-                      current_run_id: str | None = None, dpi: int = h.DPI) -> h.Section:
+                      current_run_id: str | None = None, dpi: int = h.DPI,
+                      last: dict | None = None) -> h.Section:
     """The diagnosis rows (table id ``diagnosis-table``, verdicts highlighted) and their
-    intervals (:func:`fig_diagnosis`); ``diag`` None or empty: how to make one."""
+    intervals (:func:`fig_diagnosis`); ``diag`` None or empty: how to make one, and the lab
+    history's latest diagnosis (``last``)."""
     title = "Diagnosis: what the model lacks"
     if diag is None or diag.height == 0:
-        return h.Section("diagnosis", title, no_diagnosis_note(survey_id))
+        return h.Section("diagnosis", title, no_diagnosis_note(survey_id, last))
     ranked = rank_candidates(diag)
     missing = ranked.filter(pl.col("verdict") == "missing")["effect"].to_list()
     runs = sorted(set(diag["model_run_id"].to_list()))
@@ -573,6 +585,41 @@ def staircase(runs: pl.DataFrame) -> pl.DataFrame:
     return pl.DataFrame(rows, schema=schema)
 
 
+def history_runs(records: list[dict]) -> pl.DataFrame:
+    """The lab history's ``run``/``compare`` records (``pipeline.lab.history``) as
+    ``model_runs``-like compare rows for :func:`staircase`, with the noise floor of every
+    channel (``floor`` JSON ``{"<source>:<channel>": floor}``)."""
+    rows = []
+    for r in records:
+        if r["kind"] not in ("run", "compare") or not r.get("sources"):
+            continue
+        rmse = {f"{s}:{c}": v["rmse"] for s, e in r["sources"].items()
+                for c, v in e["channels"].items()}
+        floor = {f"{s}:{c}": v["noise_floor"] for s, e in r["sources"].items()
+                 for c, v in e["channels"].items() if v["noise_floor"] is not None}
+        rows.append({"model_run_id": r.get("model_run_id") or "", "kind": "compare",
+                     "effects": list(r.get("specs") or r.get("effects") or []),
+                     "params": json.dumps({}), "rmse": json.dumps(rmse),
+                     "floor": json.dumps(floor),
+                     "created_at": dt.datetime.fromisoformat(r["created_at"])})
+    schema = {"model_run_id": pl.String, "kind": pl.String, "effects": pl.List(pl.String),
+              "params": pl.String, "rmse": pl.String, "floor": pl.String,
+              "created_at": pl.Datetime("us", "UTC")}
+    return pl.DataFrame(rows, schema=schema)
+
+
+def source_floors(runs: pl.DataFrame) -> dict[str, float]:
+    """Per source, the quadratic mean of its channels' noise floors in the latest compare
+    that records them (``floor`` column of :func:`history_runs`)."""
+    if "floor" not in runs.columns or runs.height == 0:
+        return {}
+    last = json.loads(runs.sort("created_at")["floor"][-1] or "{}")
+    per: dict[str, list[float]] = {}
+    for key, v in last.items():
+        per.setdefault(key.rpartition(":")[0], []).append(float(v))
+    return {s: float(np.sqrt(np.mean(np.square(v)))) for s, v in per.items()}
+
+
 def source_staircase(long: pl.DataFrame) -> pl.DataFrame:
     """Per step and source the quadratic mean of its channels' RMSEs (the pooled RMSE when the
     channels have equal sample counts), ``n_channels`` averaged."""
@@ -582,10 +629,11 @@ def source_staircase(long: pl.DataFrame) -> pl.DataFrame:
             .sort("source", "step"))
 
 
-def fig_staircase(long: pl.DataFrame, *, width_in: float = 10.0) -> Figure:
+def fig_staircase(long: pl.DataFrame, *, width_in: float = 10.0,
+                  floors: dict[str, float] | None = None) -> Figure:
     """RMSE against the effect sets in order of creation, one panel per unit (mm: passes' h,
     kN: wheel loads): each source's quadratic mean as a thick staircase with markers,
-    its channels as thin lines."""
+    its channels as thin lines, its noise floor (``floors``) as a dashed line."""
     steps = long.select("step", "label").unique().sort("step")
     per_source = source_staircase(long)
     units = [u for u in ("mm", "kN") if u in per_source["unit"].to_list()]
@@ -605,6 +653,9 @@ def fig_staircase(long: pl.DataFrame, *, width_in: float = 10.0) -> Figure:
             ax.step(s["step"].to_numpy(), s["rmse"].to_numpy(), where="mid", color=c, lw=2.0,
                     label=f"{source} (mean of {int(s['n_channels'].max())} channels)")
             ax.plot(s["step"].to_numpy(), s["rmse"].to_numpy(), "o", color=c, ms=5)
+            if floors and source in floors:
+                ax.axhline(floors[source], color=c, ls="--", lw=1.0,
+                           label=f"{source} noise floor")
         ax.set_ylim(bottom=0.0)
         ax.set_ylabel(f"RMSE ({unit})")
         ax.grid(alpha=0.3)
@@ -648,9 +699,10 @@ def error_history_section(runs: pl.DataFrame, survey_id: str, *,
     if have.height == 0:
         return h.Section("error-history", title, body + h.paragraph(
             "These compares recorded no RMSE.", note=True))
-    body += h.figure(fig_staircase(have), "RMSE against the effect sets, oldest first; thick: "
-                     "each source's quadratic mean over its channels, thin: the channels.",
-                     dpi=dpi)
+    body += h.figure(fig_staircase(have, floors=source_floors(runs)),
+                     "RMSE against the effect sets, oldest first; thick: each source's "
+                     "quadratic mean over its channels, thin: the channels, dashed: the "
+                     "source's noise floor (where the lab history records it).", dpi=dpi)
     n = int(steps["step"].max())
     step_cols = [h.Column(f"s{i}", f"{i}: {lab}", fmt=h.fixed(3), numeric=True)
                  for i, lab in steps.select("step", "label").iter_rows()]

@@ -356,7 +356,7 @@ def laws_for_effects(
             raise SurveyError(config_file, "effect void: no intervals (give them in "
                               "[trackstiff.void] intervals = [[mp0, mp1, g_mm], ...])")
         laws = void_laws(track, layout, intervals, float(sim["alpha"]), base_laws=base_laws,
-                         smooth_m=smooth_m)  # fmt: skip
+                         smooth_m=float(sim.get("edge_m", smooth_m)))  # fmt: skip
     return WheelLaws(out_track, laws)
 
 

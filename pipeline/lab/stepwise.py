@@ -1,0 +1,249 @@
+"""Forward-stepwise selection of ``trackstiff diagnose``: each step fits every candidate the
+current model lacks, screens them on the emulator, confirms the screen's passers by model
+runs, judges them held out, and adds the best that passes (docs/lab.md, "Forward-stepwise").
+
+Parameters live in :class:`ForwardStepwise` (scikit-learn style: set in ``__init__``, nothing
+global); the model is reached only through ``evaluate(specs) -> residual on the base rows``
+(channel units), so this module knows nothing of the chain's files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import polars as pl
+
+from pipeline.lab import diagnose as dg
+from pipeline.lab.fit import REFINE, Tried, confirm_candidate, try_candidate
+from pipeline.lab.judge import diagnosis_row, judge_step, source_groups, unavailable_row
+
+VERDICT_ORDER = {"missing": 0, "not_identifiable": 1, "not_supported": 2, "not_tried": 3}
+
+
+@dataclass
+class Baseline:
+    """The residual frame of the model as published, standardised: ``inv_sigma`` per row
+    (1 / the channel's noise floor), ``v`` the rows' weights (every source weighs the
+    same), and the held-out design (``folds``, ``groups``)."""
+
+    res: pl.DataFrame
+    floors: pl.DataFrame
+    inv_sigma: np.ndarray
+    v: np.ndarray
+    folds: dg.Folds
+    groups: object
+
+    @classmethod
+    def of(cls, res: pl.DataFrame, n_folds: int) -> Baseline:
+        floors = dg.channel_floors(res)
+        inv_sigma, v = dg.standardise(res, floors)
+        span_m = float(res["milepost"].max() - res["milepost"].min()) * dg.M_PER_MI
+        block_m, buffer_m = dg.choose_blocks(res, span_m, n_folds)
+        folds = dg.fold_masks(res["milepost"].to_numpy(), block_m, buffer_m, n_folds)
+        return cls(res, floors, inv_sigma, v, folds, source_groups(res, folds))
+
+    @property
+    def z(self) -> np.ndarray:
+        """The published model's standardised residual (noise-floor units)."""
+        return self.res["residual"].to_numpy() * self.inv_sigma
+
+
+@dataclass
+class StepwiseResult:
+    """Rows of the ``diagnosis`` table (latest step that tried each candidate), the error
+    staircase (``steps``), the specs added, and the final model's standardised residual."""
+
+    rows: list[dict]
+    steps: list[dict]
+    added: list[str]
+    z_final: np.ndarray
+    evaluations: int
+    located: dict = field(default_factory=dict)  # effect -> what its locator found
+
+
+# ``localise(cand, z, current) -> (candidate, near rows, placebo, record) | reason``: for a
+# local candidate (voids), where it is tried at this step (its located intervals) and the rows
+# it is judged on.
+Localise = Callable[[object, np.ndarray, list[str]], tuple | str]
+
+
+class ForwardStepwise:
+    """Forward-stepwise diagnosis over the held-out design of a :class:`Baseline`.
+
+    ``threshold_pct`` (%): the practical threshold a candidate's held-out reduction must clear
+    (its Holm-corrected bound); ``alpha`` the family-wise level of each step; ``n_boot`` block
+    bootstrap resamples; ``max_steps`` effects added at most; ``workers`` threads running
+    model runs (the kernels release the GIL)."""
+
+    def __init__(self, threshold_pct: float = 2.0, alpha: float = 0.05, n_boot: int = 2000,
+                 max_steps: int = 3, seed: int = 0, workers: int = 2) -> None:
+        self.threshold_pct = threshold_pct
+        self.alpha = alpha
+        self.n_boot = n_boot
+        self.max_steps = max_steps
+        self.seed = seed
+        self.workers = workers
+
+    def run(self, base: Baseline, evaluate: Callable[[tuple[str, ...]], np.ndarray],
+            candidates: list, have: set[str], current: list[str],
+            localise: Localise | None = None,
+            say: Callable[[str], None] = lambda _m: None) -> StepwiseResult:
+        """Try ``candidates`` (``pipeline.lab.candidates.Candidate``) on top of the model with
+        ``current`` effects (spec strings); ``have``: what the survey offers
+        (``Candidate.needs``)."""
+        th, alpha = self.threshold_pct, self.alpha
+        inv_sigma, v, folds, groups = base.inv_sigma, base.v, base.folds, base.groups
+        current = list(current)
+        remaining = list(candidates)
+        z = base.z
+        rows: list[dict] = []
+        steps: list[dict] = []
+        added: list[str] = []
+        located: dict = {}
+        n_eval = 0
+        for step in range(self.max_steps):
+            usable = [c for c in remaining if all(n in have for n in c.needs)]
+            if step == 0:
+                rows += [unavailable_row(c, step, th, [n for n in c.needs if n not in have])
+                         for c in remaining if c not in usable]
+            local: dict = {}
+            tryable = []
+            for c in usable:
+                if getattr(c, "local", False) and localise is not None:
+                    got = localise(c, z, current)
+                    if isinstance(got, str):
+                        rows = [r for r in rows if r["effect"] != c.effect]
+                        rows.append({**unavailable_row(c, step, th, []),
+                                     "verdict": "not_supported", "note": got})
+                        continue
+                    c, near, placebo, record = got
+                    local[c.effect] = (near, placebo)
+                    located[c.effect] = record
+                tryable.append(c)
+            if not tryable:
+                break
+            say(f"step {step}: trying {', '.join(c.effect for c in tryable)}")
+            with ThreadPoolExecutor(max_workers=max(1, self.workers)) as pool:
+                outcome = list(pool.map(lambda c, zc=z, cur=tuple(current): try_candidate(
+                    c, evaluate, zc, inv_sigma, v, folds, list(cur)), tryable))
+            tried = [t for t in outcome if isinstance(t, Tried)]
+            n_eval += sum(t.evaluations for t in tried)
+            tried, deferred, extra = self._confirm(tried, evaluate, z, base, local, current)
+            n_eval += extra
+            judged = judge_step(tried, th, alpha, v, z, groups, folds, self.n_boot, self.seed,
+                                local=local)
+            for j in judged:
+                if j["pass"] and not j["tried"].confirmed:
+                    j["pass"] = False
+                    j["why"].append(
+                        "not confirmed: a larger effect was added first in this step"
+                        if id(j["tried"]) in deferred else "could not be confirmed by model runs")
+            step_rows = [diagnosis_row(j, step, th, base.res, inv_sigma, z) for j in judged]
+            step_rows += [{**unavailable_row(c, step, th, []), "note": why}
+                          for c, why in zip(tryable, outcome, strict=True) if isinstance(why, str)]
+            for r, j in zip(step_rows, judged, strict=False):
+                if r["effect"] in located:
+                    located[r["effect"]] = self._evidence(base, z, j["tried"],
+                                                          located[r["effect"]])
+                    r["located"] = located[r["effect"]]
+            winners = [(r, j) for r, j in zip(step_rows, judged, strict=False)
+                       if r["verdict"] == "missing"]
+            steps.append({"step": step, "effects": list(current),
+                          "heldout_rmse": dg.combined_rmse(z, v),
+                          "tried": [r["effect"] for r in step_rows]})
+            # a candidate's row is from the latest step that tried it (winners are not retried)
+            rows = [r for r in rows if r["effect"] not in {s["effect"] for s in step_rows}
+                    ] + step_rows
+            if not winners:
+                break
+            best_row, best = max(winners, key=lambda rj: rj[0]["combined_reduction_pct"])
+            say(f"step {step}: {best_row['effect']} missing ({best_row['reduction_pct']:.1f} %)")
+            current.append(best_row["spec"])
+            added.append(best_row["spec"])
+            z = best["tried"].z_fit
+            remaining = [c for c in remaining if c.effect != best_row["effect"]]
+        if steps and added and steps[-1]["effects"] != current:
+            steps.append({"step": len(steps), "effects": list(current),
+                          "heldout_rmse": dg.combined_rmse(z, v), "tried": []})
+        rows = sorted(rows, key=lambda r: (VERDICT_ORDER[r["verdict"]], r["step"]
+                                           if r["verdict"] == "missing" else 0,
+                                           -(r.get("reduction_pct") or -1e9)))
+        return StepwiseResult(rows, steps, added, z, n_eval, located)
+
+    @staticmethod
+    def _evidence(base: Baseline, z: np.ndarray, t: Tried, record: dict) -> dict:
+        """A located candidate's intervals with their own gaps and before/after RMS
+        (``pipeline.lab.voids.interval_evidence``), from the fit's change of predictions."""
+        from pipeline.lab.voids import interval_evidence
+
+        g = float(t.cand.params(t.x).get("g_mm", 0.0)) if t.cand.knobs else 0.0
+        if not g or "intervals" not in record:
+            return record
+        return {**record, "g_mm_common": g,
+                "intervals": interval_evidence(base.res, z, t.column, base.v, g,
+                                               record["intervals"])}
+
+    def _confirm(self, tried: list[Tried], evaluate, z: np.ndarray, base: Baseline,
+                 local: dict, current: list[str]) -> tuple[list[Tried], set[int], int]:
+        """The screen's passers refined (fresh sensitivities) and confirmed by model runs at
+        every fold's fitted parameters, largest screened reduction first; once a confirmed
+        passer explains more than the next one's screen says it could, the rest wait for the
+        next step (where they are tried again on the improved model): model runs only for
+        what can win. Returns the candidates (confirmed ones swapped in), the ids of those
+        deferred, and the extra model runs."""
+        th, alpha = self.threshold_pct, self.alpha
+        inv_sigma, v, folds, groups = base.inv_sigma, base.v, base.folds, base.groups
+        judged = judge_step(tried, th, alpha, v, z, groups, folds, self.n_boot, self.seed,
+                            screen=True, local=local)
+        passers = [j["tried"] for j in judged if j["pass"]]
+        if not passers:
+            return tried, set(), 0
+
+        def confirm(t: Tried) -> Tried | str:
+            if t.cand.knobs:
+                fine = try_candidate(t.cand, evaluate, z, inv_sigma, v, folds, list(current),
+                                     refine=REFINE)
+                t = fine if isinstance(fine, Tried) else t
+            return confirm_candidate(t, evaluate, z, inv_sigma, v, folds, self.workers)
+
+        swap: dict[int, Tried] = {}
+        deferred: set[int] = set()
+        best = None
+        extra = 0
+        ordered = sorted(passers, key=lambda t: -t.held.reduction_pct)
+        for i, t in enumerate(ordered):
+            if best is not None and t.held.reduction_pct <= best:
+                deferred = {id(u) for u in ordered[i:]}
+                break
+            c = confirm(t)
+            if isinstance(c, str):
+                t.note = c
+                continue
+            extra += c.evaluations - t.evaluations
+            swap[id(t)] = c
+            now = judge_step([swap.get(id(u), u) for u in tried], th, alpha, v, z, groups,
+                             folds, self.n_boot, self.seed, local=local)
+            if any(j["tried"] is c and j["pass"] for j in now):
+                best = max(best if best is not None else -np.inf, c.held.reduction_pct)
+        return [swap.get(id(t), t) for t in tried], deferred, extra
+
+
+def lab_conclusion(added: list[str], unexplained: list[dict]) -> str:
+    """The diagnosis in one sentence: the effects found missing, then what structure the
+    residual still has (``pipeline.lab.structure``); "no missing effect detected" only when
+    nothing was found and every source is at its floor or white."""
+    from pipeline.lab.structure import sentence
+
+    names = [a.split(":")[0] for a in added]
+    head = ("missing: " + ", ".join(names)) if names else ""
+    if not unexplained:
+        return head or "no missing effect detected"
+    rest = sentence(unexplained[0])
+    if len(unexplained) > 1:
+        rest += f" (and in {len(unexplained) - 1} more source(s))"
+    if head:
+        return f"{head}; {rest}"
+    return f"no catalogue effect explains the remaining error; {rest}"

@@ -1,0 +1,369 @@
+"""Locating hanging ties (voids) from the survey's own residuals, with no intervals given.
+
+A void makes the track's response load-dependent over a few metres: the lighter pass
+deflects more there than the linear model predicts from the main run, and the wheels of a
+validation run (another car, another speed) see a soft-then-stiff spring. How a void shows in
+every compared channel is learnt from the model itself, not assumed:
+
+1. **A comb.** One model run with short voids laid every ``COMB_SPACING_M`` along the line
+   (``comb``): lengths 2, 4 and 8 m, on the left or the right rail in turn, gap
+   ``COMB_GAP_MM``. Its change of every prediction, standardised (noise-floor units), is the
+   response of each channel to a void of each kind; averaged over the teeth of a kind and
+   read relative to the tooth's start, it is that kind's **template** (``templates``).
+2. **An energy filter.** Slid along the line, each kind's energy envelope (where a void of
+   that kind puts its error, not its exact waveform, which no model gets to the metre) is
+   correlated with the residual's excess energy, giving at each start position a statistic
+   centred and scaled by its own median and upper spread over the line (voids are sparse, so
+   those quantiles belong to the null, whatever the noise's colour or the model's remaining
+   error; ``scan``). Peaks above ``THRESHOLD`` are located voids, strongest first, each one's
+   error explained away before the next is looked for (``peaks``).
+3. **Honest windows.** The diagnosis judges a located void only on data that did not locate
+   it: for every compared run and rail (a *group*), the scan is repeated without that group's
+   channels, and the group's rows are judged near the voids that scan finds
+   (``locate``). A void is therefore never judged on the noise that placed it; and a group
+   keeps a void only where the model's own void waveform fits the other groups' rows with a
+   positive gap (``confirm_by_waveform``): the energy filter also finds a crossing the model
+   gets wrong.
+
+Units: mileposts in mi, positions in m, gaps in mm, statistics dimensionless.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+
+from pipeline.survey import M_PER_MI
+
+COMB_SPACING_M = 120.0  # teeth far enough apart that a car's response to one has died out
+COMB_LENGTHS_M = (2.0, 4.0, 8.0)  # the hanging-tie stretches looked for (3-13 ties)
+COMB_GAP_MM = 1.5  # the teeth's gap: a mid-range void, well inside the linear response
+COMB_EDGE_M = 40.0  # no tooth this close to the compared span's ends
+REACH_M = 25.0  # a template spans this before the tooth's start and after its end
+THRESHOLD = 10.0  # a located void: the normalised energy statistic at its peak (docs/lab.md)
+MAX_PER_KM = 4.0  # at most this many located voids per km (the strongest)
+MATCH_M = 3.0  # a leave-one-out location within this of a full one is the same void
+CORE_M = (6.0, 40.0)  # a void's load error (95 % of a template's energy): from this before
+# its start to this after its end (the car's body and truck modes carry it a car length on)
+ENVELOPE_M = 3.0  # a template's energy is smoothed over this: where, not the exact waveform
+
+
+@dataclass(frozen=True)
+class Tooth:
+    """One void of the comb: ``[mp0, mp1]`` (mi) on ``rail`` L or R, ``length_m`` long."""
+
+    mp0: float
+    mp1: float
+    rail: str
+    length_m: float
+
+
+@dataclass(frozen=True)
+class Located:
+    """A located void: ``[milepost_start, milepost_end]`` (mi), its kind (``rail`` L, R or
+    both, ``length_m``), the energy filter's statistic ``z`` (normalised) and amplitude
+    ``g_mm`` (the gap of a void of that kind that fits the residual best, linear)."""
+
+    milepost_start: float
+    milepost_end: float
+    rail: str
+    length_m: float
+    z: float
+    g_mm: float
+
+
+def comb(mp_lo: float, mp_hi: float, spacing_m: float = COMB_SPACING_M,
+         lengths_m: tuple[float, ...] = COMB_LENGTHS_M, edge_m: float = COMB_EDGE_M
+         ) -> list[Tooth]:
+    """Teeth every ``spacing_m`` over ``[mp_lo, mp_hi]`` (mi), kinds cycling over the lengths
+    and then the rails, so that each kind has about the same number of teeth."""
+    s_lo, s_hi = mp_lo * M_PER_MI + edge_m, mp_hi * M_PER_MI - edge_m
+    kinds = [(rail, L) for rail in ("L", "R") for L in lengths_m]
+    out = []
+    for k, s in enumerate(np.arange(s_lo, s_hi - max(lengths_m), spacing_m)):
+        rail, L = kinds[k % len(kinds)]
+        out.append(Tooth(s / M_PER_MI, (s + L) / M_PER_MI, rail, L))
+    return out
+
+
+def comb_spec(teeth: list[Tooth], alpha: float, gap_mm: float = COMB_GAP_MM) -> str:
+    """The ``void`` effect spec of the comb (each tooth's gap on its own rail only)."""
+    rows = ",".join(f"[{t.mp0:.7f},{t.mp1:.7f},{gap_mm if t.rail == 'L' else 0.0:g},"
+                    f"{gap_mm if t.rail == 'R' else 0.0:g}]" for t in teeth)
+    return f"void:alpha={alpha:g},intervals=[{rows}]"
+
+
+def void_spec(located: list[Located], g_mm: float, alpha: float) -> str:
+    """The ``void`` effect spec of located voids, one gap ``g_mm`` on both rails of each."""
+    rows = ",".join(f"[{v.milepost_start:.7f},{v.milepost_end:.7f}]" for v in located)
+    return f"void:alpha={alpha:g},g_mm={g_mm:.6g},intervals=[{rows}]"
+
+
+@dataclass
+class Grid:
+    """The compared channels binned on a 1 m grid from ``s0_m``: ``Z[c]`` the mean
+    standardised residual per bin (0 where empty) and ``W[c]`` 1 where the bin has a row."""
+
+    s0_m: float
+    channels: list[tuple[str, str]]  # (source, channel)
+    rails: list[str]
+    units: list[str]
+    Z: np.ndarray  # (C, n)
+    W: np.ndarray  # (C, n)
+    bin_of_row: np.ndarray  # per residual row: its bin
+    channel_of_row: np.ndarray  # per residual row: its channel index
+
+
+def binned(res: pl.DataFrame, z: np.ndarray) -> Grid:
+    """``z`` (per residual row) binned per channel on a 1 m milepost grid."""
+    s = res["milepost"].to_numpy() * M_PER_MI
+    s0 = float(np.floor(s.min()))
+    b = np.round(s - s0).astype(np.int64)  # bins centred on whole metres from s0
+    n = int(b.max()) + 1
+    keys = res.select("source", "channel", "rail", "unit").unique(maintain_order=True).sort(
+        "source", "channel")
+    channels = list(zip(keys["source"].to_list(), keys["channel"].to_list(), strict=True))
+    lookup = {c: i for i, c in enumerate(channels)}
+    ci = np.array([lookup[c] for c in zip(res["source"].to_list(), res["channel"].to_list(),
+                                          strict=True)], dtype=np.int64)
+    flat = ci * n + b
+    cnt = np.bincount(flat, minlength=len(channels) * n).reshape(len(channels), n)
+    tot = np.bincount(flat, weights=np.nan_to_num(z), minlength=len(channels) * n
+                      ).reshape(len(channels), n)
+    W = (cnt > 0).astype(float)
+    Z = np.where(cnt > 0, tot / np.maximum(cnt, 1), 0.0)
+    return Grid(s0, channels, keys["rail"].to_list(), keys["unit"].to_list(), Z, W, b, ci)
+
+
+def templates(grid: Grid, delta: np.ndarray, teeth: list[Tooth], reach_m: float = REACH_M
+              ) -> dict[tuple[str, float], np.ndarray]:
+    """Per void kind ``(rail, length_m)`` (rails L, R and ``both`` = their sum): the mean
+    response of every channel to one tooth of that kind, ``(C, J)`` on 1 m offsets from
+    ``reach_m`` before the tooth's start to ``reach_m`` after its end. ``delta``: the comb's
+    standardised change of every prediction (per residual row)."""
+    D = binned_like(grid, delta)
+    out: dict[tuple[str, float], np.ndarray] = {}
+    R = int(reach_m)
+    for L in sorted({t.length_m for t in teeth}):
+        J = 2 * R + int(np.ceil(L))
+        for rail in ("L", "R"):
+            acc, n = np.zeros((len(grid.channels), J)), np.zeros((len(grid.channels), J))
+            for t in (t for t in teeth if t.rail == rail and t.length_m == L):
+                i0 = int(np.round(t.mp0 * M_PER_MI - grid.s0_m)) - R
+                lo, hi = max(0, i0), min(D.shape[1], i0 + J)
+                if hi <= lo:
+                    continue
+                acc[:, lo - i0:hi - i0] += D[:, lo:hi] * grid.W[:, lo:hi]
+                n[:, lo - i0:hi - i0] += grid.W[:, lo:hi]
+            if n.sum() > 0:
+                out[(rail, L)] = np.where(n > 0, acc / np.maximum(n, 1), 0.0)
+        if ("L", L) in out and ("R", L) in out:
+            out[("both", L)] = out[("L", L)] + out[("R", L)]
+    return out
+
+
+def binned_like(grid: Grid, values: np.ndarray) -> np.ndarray:
+    """Per-row ``values`` binned on ``grid`` (mean per channel and bin, 0 where empty)."""
+    C, n = grid.Z.shape
+    flat = grid.channel_of_row * n + grid.bin_of_row
+    cnt = np.bincount(flat, minlength=C * n).reshape(C, n)
+    tot = np.bincount(flat, weights=np.nan_to_num(values), minlength=C * n).reshape(C, n)
+    return np.where(cnt > 0, tot / np.maximum(cnt, 1), 0.0)
+
+
+def scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.ndarray,
+         reach_m: float = REACH_M, smooth_m: float = ENVELOPE_M
+         ) -> dict[tuple[str, float], tuple[np.ndarray, np.ndarray]]:
+    """Energy filter of every kind over the channels ``use`` (bool per channel): per start
+    bin, the normalised statistic ``T`` and the amplitude (multiples of the comb's gap).
+
+    The kernel of a load channel is its template's energy envelope ``k = smooth(t^2)`` (over
+    ``smooth_m``; a pass's h, whose response is the void's own extent, unsmoothed): where a
+    void of that kind puts its error, not the exact waveform, which
+    depends on details of the car and the void that no model gets to the metre (a matched
+    filter on the waveform lost the outside generator's voids to a 0.5 m phase error). With
+    ``e = Z^2 - 1`` the excess energy of the standardised residual, ``a = sum W e k`` and
+    ``b = sum W k^2`` over the channels and offsets: ``a / sqrt(2 b)`` is the statistic
+    (chi-square null of white unit noise), then centred and scaled by its own median and
+    upper spread over the line (the null whatever the noise's colour and the model's
+    remaining error); the amplitude
+    ``sqrt(max(a, 0) / b)`` is the void's size relative to the comb's tooth."""
+    from scipy.signal import correlate
+
+    R = int(reach_m)
+    n = grid.Z.shape[1]
+    w = max(1, int(round(smooth_m)))
+    E = grid.W * (grid.Z ** 2 - 1.0)
+    out = {}
+    for kind, t in temps.items():
+        a = np.zeros(n)
+        b = np.zeros(n)
+        for c in np.flatnonzero(use):
+            if not np.any(t[c]):
+                continue
+            # a pass's h responds where the sensor is over the void (the local basin: its
+            # extent is the void's, which fixes the length); loads are smoothed (above)
+            wc = 1 if grid.units[c] == "mm" else w
+            k = np.convolve(t[c] ** 2, np.ones(wc) / wc, mode="same")
+            # a[i] = sum_j E[i - R + j] k[j]: the kernel's first offset is R bins before
+            # the start bin i
+            a += correlate(np.pad(E[c], (R, k.size)), k, mode="valid")[:n]
+            b += correlate(np.pad(grid.W[c], (R, k.size)), k ** 2, mode="valid")[:n]
+        # a start whose kernel has lost half its rows (dropouts, the line's ends, a void
+        # explained away) cannot be judged: its few rows would be divided by a small b
+        ok = b > 0.5 * float(np.median(b[b > 0])) if np.any(b > 0) else np.zeros(n, bool)
+        s = np.where(ok, a / np.sqrt(2.0 * np.where(ok, b, 1.0)), 0.0)
+        # the null's centre and upper spread from the line itself: median, and the 90 %
+        # quantile's distance above it over N(0, 1)'s (1.2816); an energy sum is skewed to the
+        # right, which a symmetric spread (the MAD) would understate, and voids are sparse
+        # (a few % of the starts), which leaves these two quantiles to the null
+        centre = float(np.median(s[ok])) if ok.any() else 0.0
+        spread = (float(np.quantile(s[ok], 0.9)) - centre) / 1.2816 if ok.any() else 1.0
+        T = (s - centre) / spread if spread > 0 else np.zeros(n)
+        amp = np.sqrt(np.maximum(a, 0.0) / np.where(ok, b, np.inf))
+        out[kind] = (np.where(ok, T, 0.0), np.where(ok, amp, 0.0))
+    return out
+
+
+def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD,
+          max_n: int | None = None, gap_mm: float = COMB_GAP_MM,
+          core_m: tuple[float, float] = CORE_M, reach_m: float = REACH_M) -> list[Located]:
+    """Located voids, strongest first, by explaining away: scan (:func:`scan`), take the
+    best kind's highest statistic if above ``threshold``, remove that void's error from the
+    residual (its bins from ``core_m[0]`` before its start to ``core_m[1]`` after its end,
+    where a void's load error lives), scan again, with no start within ``reach_m`` of a
+    located one (closer voids are reported as one); at most ``max_n``. Removing the error,
+    not just the neighbouring peaks, is what keeps a strong void's side lobes (the kernel
+    still overlapping its error a template's reach away) from reading as voids of their own,
+    while a second void nearby still stands."""
+    g = Grid(grid.s0_m, grid.channels, grid.rails, grid.units, grid.Z.copy(), grid.W.copy(),
+             grid.bin_of_row, grid.channel_of_row)
+    out: list[Located] = []
+    while max_n is None or len(out) < max_n:
+        scanned = scan(g, temps, use)
+        kinds = list(scanned)
+        if not kinds:
+            break
+        T = np.stack([scanned[k][0] for k in kinds])
+        A = np.stack([scanned[k][1] for k in kinds])
+        best = np.argmax(T, axis=0)
+        top = T[best, np.arange(T.shape[1])]
+        for v in out:  # one void per template reach: closer ones are reported as one
+            j = int(round(v.milepost_start * M_PER_MI - g.s0_m))
+            top[max(0, j - int(reach_m)):j + int(np.ceil(v.length_m + core_m[1])) + 1] = -np.inf
+        i = int(np.argmax(top))
+        if not top[i] >= threshold:
+            break
+        rail, L = kinds[best[i]]
+        s = g.s0_m + i
+        out.append(Located(s / M_PER_MI, (s + L) / M_PER_MI, rail, float(L), float(top[i]),
+                           float(np.clip(A[best[i], i] * gap_mm, 0.0, 10.0))))
+        lo, hi = max(0, i - int(core_m[0])), min(g.Z.shape[1], i + int(np.ceil(L + core_m[1])))
+        g.Z[:, lo:hi] = 0.0
+        g.W[:, lo:hi] = 0.0
+    return sorted(out, key=lambda v: v.milepost_start)
+
+
+@dataclass
+class Location:
+    """What :func:`locate` found: the voids located on all channels (``voids``), which
+    groups' leave-one-out scans found each (``found_without``: per void, the groups whose
+    data it was found without), and per residual row whether it is judged (``near``: within
+    ``reach_m`` of a void found without the row's own group)."""
+
+    voids: list[Located]
+    found_without: list[list[str]]
+    near: np.ndarray
+    groups: list[str]
+
+
+def row_groups(res: pl.DataFrame) -> np.ndarray:
+    """Each residual row's group: its compared run and rail (``passes/P1:L``)."""
+    return (res["source"] + ":" + res["rail"]).to_numpy()
+
+
+def locate(res: pl.DataFrame, z: np.ndarray, delta: np.ndarray, teeth: list[Tooth],
+           reach_m: float = 15.0, threshold: float = THRESHOLD) -> Location:
+    """Voids located in the standardised residual ``z`` with the comb's response ``delta``
+    (both per residual row), and the rows each group is judged on (module docstring)."""
+    grid = binned(res, z)
+    temps = templates(grid, delta, teeth)
+    span_km = (grid.Z.shape[1]) / 1000.0
+    max_n = max(1, int(np.ceil(MAX_PER_KM * span_km)))
+    chan_group = np.array([f"{src}:{rail}" for (src, _), rail in zip(grid.channels,
+                                                                      grid.rails, strict=True)])
+    full = peaks(grid, temps, np.ones(len(grid.channels), bool), threshold, max_n=max_n)
+    groups = sorted(set(chan_group))
+    found_without: list[list[str]] = [[] for _ in full]
+    for g in groups:
+        use = chan_group != g
+        if not use.any():
+            continue
+        loo = peaks(grid, temps, use, threshold, max_n=max_n)
+        for k, v in enumerate(full):
+            if any(abs(w.milepost_start - v.milepost_start) * M_PER_MI <= MATCH_M for w in loo):
+                found_without[k].append(g)
+    keep = [k for k, f in enumerate(found_without) if f]
+    voids = [full[k] for k in keep]
+    found_without = [found_without[k] for k in keep]
+    rg = row_groups(res)
+    mp = res["milepost"].to_numpy()
+    near = np.zeros(res.height, bool)
+    reach = reach_m / M_PER_MI
+    for v, f in zip(voids, found_without, strict=True):
+        inside = (mp >= v.milepost_start - reach) & (mp <= v.milepost_end + reach)
+        near |= inside & np.isin(rg, f)
+    return Location(voids, found_without, near, groups)
+
+
+def confirm_by_waveform(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v: np.ndarray,
+                        loc: Location, reach_m: float = 15.0) -> Location:
+    """Keep, for each judged group, only the voids whose modelled waveform fits the residual
+    with a positive gap on the *other* groups' rows near it: ``column`` the model's change of
+    the standardised predictions with every located void at a unit gap, ``v`` the rows'
+    weights. The energy scan locates wherever the error is large (a road crossing the model
+    gets wrong as well as a void); a void is one whose own response, in sign and shape, is
+    what the other runs see there. Each group's decision uses no row of its own, so its
+    judged rows stay out of every choice made about them."""
+    rg = row_groups(res)
+    mp = res["milepost"].to_numpy()
+    reach = reach_m / M_PER_MI
+    keep_v, keep_f = [], []
+    near = np.zeros(res.height, bool)
+    for vd_, found in zip(loc.voids, loc.found_without, strict=True):
+        inside = (mp >= vd_.milepost_start - reach) & (mp <= vd_.milepost_end + reach)
+        ok = []
+        for g in found:
+            m = inside & (rg != g)
+            den = float(np.sum(v[m] * column[m] ** 2))
+            if den > 0 and float(np.sum(v[m] * column[m] * z[m])) > 0:
+                ok.append(g)
+        if ok:
+            keep_v.append(vd_)
+            keep_f.append(ok)
+            near |= inside & np.isin(rg, ok)
+    return Location(keep_v, keep_f, near, loc.groups)
+
+
+def interval_evidence(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v: np.ndarray,
+                      g_mm: float, intervals: list[dict], reach_m: float = 15.0) -> list[dict]:
+    """Each located interval's own gap and evidence once the candidate is fitted: ``column``
+    the fit's change of the standardised predictions at its common gap ``g_mm``; per
+    interval, the least-squares multiple of that change over the rows within ``reach_m`` of
+    it (its own gap is ``g_mm`` times that, the void's response being close to linear in the
+    gap) and the RMS of those rows before and after (noise-floor units)."""
+    mp = res["milepost"].to_numpy()
+    reach = reach_m / M_PER_MI
+    out = []
+    for iv in intervals:
+        m = (mp >= iv["milepost_start"] - reach) & (mp <= iv["milepost_end"] + reach)
+        den = float(np.sum(v[m] * column[m] ** 2))
+        beta = max(0.0, float(np.sum(v[m] * column[m] * z[m])) / den) if den > 0 else 0.0
+        after = z[m] - beta * column[m]
+        wsum = float(np.sum(v[m])) or 1.0
+        out.append({**iv, "g_mm": g_mm * beta,
+                    "rms_before_noise_units": float(np.sqrt(np.sum(v[m] * z[m] ** 2) / wsum)),
+                    "rms_after_noise_units": float(np.sqrt(np.sum(v[m] * after ** 2) / wsum))})
+    return out
