@@ -160,7 +160,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from pipeline.synth import parse_hidden, synth_survey
 
     try:
-        hidden, params = parse_hidden(args.hidden) if args.hidden else (None, None)
+        specs = [parse_hidden(s) for s in args.hidden or []]
+        hidden = [name for name, _ in specs] or None
+        params = {name: p for name, p in specs} or None
         with tqdm(total=100, desc="synth", unit="%", disable=args.quiet) as bar:
             def progress(stage: str, fraction: float) -> None:
                 bar.n = int(round(100 * fraction))
@@ -172,7 +174,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
                                   survey_id=args.survey_id, misread_tag=args.misread_tag,
                                   gzip=args.gzip, progress=progress, overwrite=args.overwrite,
                                   validation=args.validation,
-                                  load_channels=args.load_channels)
+                                  load_channels=args.load_channels,
+                                  noise_ar1=args.noise_ar1,
+                                  stated_noise_mm=args.stated_noise_mm)
     except (ValueError, FileExistsError, NotImplementedError) as exc:
         raise TrackstiffError(f"synth: {exc}") from None
     _say(f"wrote {folder} and {folder.parent / (folder.name + '.truth.json')}")
@@ -400,10 +404,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write a synthetic survey with its truth")
     p.add_argument("out_dir", type=Path)
     p.add_argument("--km", type=float, default=20.0)
-    p.add_argument("--hidden", default=None, help="EFFECT[=k=v,...]")
+    p.add_argument("--hidden", action="append", default=None, metavar="EFFECT[:k=v,...]",
+                   help="hide an effect (repeat for several at once, e.g. --hidden "
+                        "rail_profile --hidden void:g=1.5); docs/synth.md lists them")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise-mm", type=float, default=0.15)
-    p.add_argument("--survey-id", default=None)
+    p.add_argument("--noise-mm", type=float, default=0.15,
+                   help="the h noise's marginal sd (mm)")
+    p.add_argument("--noise-ar1", type=float, default=0.0, metavar="PHI",
+                   help="h noise AR(1) per sample, lag-1 correlation 0 <= PHI < 1 (0: white)")
+    p.add_argument("--stated-noise-mm", type=float, default=None,
+                   help="the noise survey.toml states (default: --noise-mm)")
+    p.add_argument("--survey-id", default=None,
+                   help="default SYN-<seed>-<digest of the options>")
     p.add_argument("--misread-tag", action="store_true")
     p.add_argument("--gzip", action="store_true")
     p.add_argument("--overwrite", action="store_true", help="replace an existing folder")

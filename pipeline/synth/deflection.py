@@ -177,15 +177,47 @@ def cubic_sweep(P_kN: float, y_c_mm: float, EI_Nm2: float, a_m: float, d_m: floa
     return np.exp(lu), yw, yr
 
 
-def cubic_basin(u1_MPa: np.ndarray, P_kN: float, y_c_mm: float, EI_Nm2: float, a_m: float,
+N_LOAD_NODES = 9  # Chebyshev nodes in log P of the cubic basin at a load per sample
+LOAD_PAD = 1.02  # the load nodes reach this factor beyond the samples' range
+
+
+def cubic_basin(u1_MPa: np.ndarray, P_kN, y_c_mm: float, EI_Nm2: float, a_m: float,
                 d_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Cubic-foundation two-wheel basin ``(y_wheel_mm, yr_mm)`` at the local ``u1_MPa``.
 
-    Barycentric interpolation of the solve_bvp sweep, ``log y`` against ``log u``.
+    Barycentric interpolation of the solve_bvp sweep, ``log y`` against ``log u``. ``P_kN``
+    one load, or one per sample (dynamic_load's actual load): then sweeps at
+    ``N_LOAD_NODES`` Chebyshev loads over the samples' range, each interpolated in ``log u``,
+    and those values barycentrically in ``log P`` per sample (docs/synth.md gives the error).
     """
     u1 = np.asarray(u1_MPa, dtype=float)
     lo = min(1.0, float(np.min(u1)) * 0.9) if u1.size else 1.0
     hi = max(300.0, float(np.max(u1)) * 1.1) if u1.size else 300.0
+    P = np.asarray(P_kN, dtype=float)
+    if P.ndim == 0 or P.size == 0 or float(P.min()) == float(P.max()):
+        P0 = float(P) if P.ndim == 0 else float(P.flat[0]) if P.size else 159.0
+        return _cubic_at_load(u1, P0, y_c_mm, EI_Nm2, a_m, d_m, lo, hi)
+    P = np.broadcast_to(P, u1.shape)
+    n = N_LOAD_NODES
+    lp_lo, lp_hi = np.log(float(P.min()) / LOAD_PAD), np.log(float(P.max()) * LOAD_PAD)
+    k = np.arange(n)
+    nodes = (lp_lo + lp_hi) / 2 + (lp_hi - lp_lo) / 2 * np.cos(np.pi * (k + 0.5) / n)
+    vals = [_cubic_at_load(u1, float(np.exp(lp)), y_c_mm, EI_Nm2, a_m, d_m, lo, hi)
+            for lp in nodes]  # n sweeps, each vectorised over the samples
+    weights = (-1.0) ** k * np.sin(np.pi * (k + 0.5) / n)  # Chebyshev points, first kind
+    x = np.log(P)[..., None] - nodes  # (..., n)
+    hit = np.isclose(x, 0.0, rtol=0.0, atol=1e-14)
+    x = np.where(hit, 1.0, x)
+    w = np.where(hit.any(axis=-1, keepdims=True), hit.astype(float), weights / x)
+    out = []
+    for part in (0, 1):
+        ly = np.stack([np.log(v[part]) for v in vals], axis=-1)
+        out.append(np.exp((w * ly).sum(axis=-1) / w.sum(axis=-1)))
+    return out[0], out[1]
+
+
+def _cubic_at_load(u1: np.ndarray, P_kN: float, y_c_mm: float, EI_Nm2: float, a_m: float,
+                   d_m: float, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
     us, yw, yr = cubic_sweep(float(P_kN), float(y_c_mm), float(EI_Nm2), float(a_m),
                              float(d_m), lo, hi)
     lu = np.log(us)
@@ -225,7 +257,7 @@ def cubic_law(y_c_mm: float) -> Callable:
     return law
 
 
-def fd_basin(u_MPa: np.ndarray, P_kN: float, EI_Nm2: float, a_m: float, d_m: float,
+def fd_basin(u_MPa: np.ndarray, P_kN, EI_Nm2: float, a_m: float, d_m: float,
              law: Callable, soft_factor: float = 1.0, n_per_a: int = 178,
              batch: int = 128, max_iter: int = 60, return_profile: bool = False):
     """Two-wheel basin on uniform track of a nonlinear foundation law, per sample.
@@ -235,13 +267,15 @@ def fd_basin(u_MPa: np.ndarray, P_kN: float, EI_Nm2: float, a_m: float, d_m: flo
     ``soft_factor`` scales the tail modulus used to size the domain (``alpha`` for voids).
     The beam is symmetric about the midpoint between the wheels, so only that half is
     discretised (mirror ghost nodes); the far end is clamped 12 tail decay lengths out.
-    Grid spacing ``a/n_per_a`` (``n_per_a`` even, about 1 cm). Returns
+    Grid spacing ``a/n_per_a`` (``n_per_a`` even, about 1 cm). ``P_kN``: one load, or one
+    per sample. Returns
     ``(y_wheel_mm, yr_mm)``; with ``return_profile`` also ``(x_m, y_mm)`` of the first sample
     over the whole beam, ``x`` from axle 1, positive towards the sensor.
     """
     if n_per_a % 2:
         raise ValueError("n_per_a must be even (midpoint on a node)")
     u_all = np.atleast_1d(np.asarray(u_MPa, dtype=float))
+    P_all = np.broadcast_to(np.asarray(P_kN, dtype=float), u_all.shape)
     yw_all, yr_all = np.empty(u_all.size), np.empty(u_all.size)
     h = a_m / n_per_a
     i1 = n_per_a // 2  # axle 1's node; node 0 is the midpoint
@@ -255,7 +289,7 @@ def fd_basin(u_MPa: np.ndarray, P_kN: float, EI_Nm2: float, a_m: float, d_m: flo
         half = np.ones(n)
         half[0] = 0.5  # the midpoint row, halved to keep the mirrored matrix symmetric
         rhs_load = np.zeros((B, n))
-        rhs_load[:, i1] = P_kN * 1e3 * h ** 3 / EI_Nm2 * 1e3  # -> y in mm
+        rhs_load[:, i1] = P_all[b0:b0 + batch] * 1e3 * h ** 3 / EI_Nm2 * 1e3  # -> y in mm
         y = np.zeros((B, n))
         state = prev = None
         for _ in range(max_iter):
@@ -299,17 +333,19 @@ def fd_basin(u_MPa: np.ndarray, P_kN: float, EI_Nm2: float, a_m: float, d_m: flo
     return yw_all, yr_all
 
 
-def void_basin(u_MPa: np.ndarray, g_mm: np.ndarray, alpha: float, P_kN: float, EI_Nm2: float,
+def void_basin(u_MPa: np.ndarray, g_mm: np.ndarray, alpha: float, P_kN, EI_Nm2: float,
                a_m: float, d_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Two-wheel basin on the hanging-tie law with gap ``g_mm`` (per sample) and ``alpha``."""
+    """Two-wheel basin on the hanging-tie law with gap ``g_mm`` (per sample) and ``alpha``,
+    at one load ``P_kN`` or one per sample."""
     u = np.atleast_1d(np.asarray(u_MPa, dtype=float))
     g = np.broadcast_to(np.asarray(g_mm, dtype=float), u.shape)
+    P = np.broadcast_to(np.asarray(P_kN, dtype=float), u.shape)
     yw, yr = np.empty(u.size), np.empty(u.size)
     order = np.argsort(u)  # similar moduli share a batch: smaller domains
     batch = 128
     for b0 in range(0, u.size, batch):
         idx = order[b0:b0 + batch]
-        yw[idx], yr[idx] = fd_basin(u[idx], P_kN, EI_Nm2, a_m, d_m, void_law(g[idx], alpha),
+        yw[idx], yr[idx] = fd_basin(u[idx], P[idx], EI_Nm2, a_m, d_m, void_law(g[idx], alpha),
                                     soft_factor=alpha, batch=batch)
     return yw, yr
 

@@ -10,7 +10,7 @@ transcriptions of ``model.rhs`` / ``model.wheel_loads``. ``pipeline.vehicle.inte
 fast integrator and its kernels, the code under test), ``pipeline.vehicle.laws`` and
 ``pipeline.effects`` are never imported, so no equation is shared with them;
 tests/test_synth.py checks :func:`_deriv` against ``model.rhs``. The cubic law's curve comes
-from direct finite-difference beam solves (:class:`CubicCurve`), not from the pipeline's
+from direct finite-difference beam solves (``curve.CubicCurve``), not from the pipeline's
 tables.
 
 **Breakpoints.** The track input is piecewise polynomial on its 0.25 m grid (``KE`` and the
@@ -33,7 +33,6 @@ mirrored car is the same problem.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable
@@ -43,9 +42,20 @@ import numba
 import numpy as np
 from scipy.integrate import DOP853, solve_ivp
 
+from pipeline.synth.curve import (
+    CURVE_DA,
+    CURVE_DZETA,
+    P_CURVE_MAX_N,
+    A_of_KE,
+    CubicCurve,
+    cubic_curve,
+    eta_at,
+    ln_multiplier,
+)
 from pipeline.synth.deflection import winkler_KE_kN_per_mm
 from pipeline.vehicle.model import (
     N_DOF,
+    WHEEL_NAMES,
     X_POS,
     Z_W0,
     Model,
@@ -74,43 +84,12 @@ BLOCK = 20000  # outputs converted to loads at a time
 P_OFF, P_X0, P_IDX, P_VX0, P_VIDX = 15, 23, 24, 25, 26
 # packed force laws (RideLaws.packed): contact law id, void alpha, 1/y_c (1/m), c_t0 (N s/m),
 # c_t exponent n, 1/KE_0 (m/N), wedge mu_w, 1/v0 (s/m), curve table grid: A0, 1/dA, 1/dzeta,
-# dzeta
+# dzeta; wheel flat (RideLaws.flat): its wheel (-1: none), phase (m of the wheel's travel),
+# circumference C (m), 1/C, flat length L (m), 2 pi / L, half its depth (m)
 (L_ID, L_ALPHA, L_INV_YC, L_CT0, L_NCT, L_INV_KE0, L_MU, L_INV_V0, L_A0, L_INV_DA, L_INV_DZ,
- L_DZ) = range(12)
-N_LAW = 12
+ L_DZ, L_FW, L_FX0, L_FC, L_INV_FC, L_FL, L_FK, L_FH) = range(19)
+N_LAW = 19
 LAW_IDS = {"linear": 0, "void": 1, "cubic": 2}
-
-
-@numba.njit(cache=True)
-def _ln_multiplier(A, zeta, law, ctab):  # pragma: no cover - compiled
-    """``ln m`` of the cubic wheel curve at ``A = beta a`` and ``zeta = asinh(|y| / y_c)``:
-    the table's tensor-product cubic spline (C2 in both), linear in zeta past the last node.
-
-    ``ctab`` row ``j`` (A cell ``j``): per zeta cell ``k`` 16 coefficients, ``[16 k + 4 p + q]``
-    multiplying ``dA^(3 - q) dzeta^(3 - p)``; then the end value and end slope in zeta, each
-    a cubic in ``dA`` (4 coefficients).
-    """
-    n_cells = ctab.shape[0]
-    nk = (ctab.shape[1] - 8) // 16
-    dA = 1.0 / law[L_INV_DA]
-    dz = law[L_DZ]
-    j = min(max(int(np.floor((A - law[L_A0]) * law[L_INV_DA])), 0), n_cells - 1)
-    da = A - law[L_A0] - j * dA
-    kz = int(zeta * law[L_INV_DZ])
-    if kz >= nk:
-        e = 16 * nk
-        v = ((ctab[j, e] * da + ctab[j, e + 1]) * da + ctab[j, e + 2]) * da + ctab[j, e + 3]
-        sl = ((ctab[j, e + 4] * da + ctab[j, e + 5]) * da + ctab[j, e + 6]) * da \
-            + ctab[j, e + 7]
-        return v + sl * (zeta - nk * dz)
-    d = zeta - kz * dz
-    b = 16 * kz
-    res = 0.0
-    for p in range(4):
-        c = b + 4 * p
-        coef = ((ctab[j, c] * da + ctab[j, c + 1]) * da + ctab[j, c + 2]) * da + ctab[j, c + 3]
-        res = res * d + coef
-    return res
 
 
 @numba.njit(cache=True)
@@ -124,14 +103,16 @@ def _spring(y, ke, fv, law, ctab):  # pragma: no cover - compiled
         return law[L_ALPHA] * ke * fv + ke * (y - fv)
     if lid == 2.0:  # cubic: KE y m(|y| / y_c; A), the two-wheel curve of the local modulus
         zeta = np.arcsinh(abs(y) * law[L_INV_YC])
-        return ke * y * np.exp(_ln_multiplier(fv, zeta, law, ctab))
+        return ke * y * np.exp(ln_multiplier(fv, zeta, law[L_A0], law[L_INV_DA], law[L_INV_DZ],
+                                           law[L_DZ], ctab))
     return ke * y
 
 
 @numba.njit(cache=True)
 def _contact(y, par, tab, vtab, law, fld, ctab, Q):  # pragma: no cover - compiled
     """Wheel loads ``Q`` (8,) in N of the state ``y = [q, q', x]``:
-    ``Q = max(0, S(z_w - r) + c_t(KE) (z_w' - r' v))``."""
+    ``Q = max(0, S(z_w - r) + c_t(KE) (z_w' - r' v))``; under a flat wheel ``r`` is the rail
+    level plus the tread's dip (a smaller radius lowers the wheel as a lower rail would)."""
     x0, idx, vx0, vidx = par[P_X0], par[P_IDX], par[P_VX0], par[P_VIDX]
     x = y[38]
     nv = vtab.size
@@ -141,6 +122,7 @@ def _contact(y, par, tab, vtab, law, fld, ctab, Q):  # pragma: no cover - compil
     n = tab.shape[1]
     lid = law[L_ID]
     c0, nct, ike0 = law[L_CT0], law[L_NCT], law[L_INV_KE0]
+    fw = int(law[L_FW])
     for k in range(8):
         rail = k % 2
         u = (x - par[P_OFF + k] - x0) * idx
@@ -158,6 +140,13 @@ def _contact(y, par, tab, vtab, law, fld, ctab, Q):  # pragma: no cover - compil
         if u > 0.0 and u < n - 1.0:
             slope = ((6 * t2 - 6 * t) * (p0 - p1) + (3 * t2 - 4 * t + 1) * m0
                      + (3 * t2 - 2 * t) * m1) * idx
+        if k == fw:  # wheel flat: the tread's dip under this wheel, once per turn
+            xi = x - par[P_OFF + k] - law[L_FX0]
+            xi -= law[L_FC] * np.floor(xi * law[L_INV_FC])
+            if xi < law[L_FL]:
+                ph = xi * law[L_FK]
+                lev += law[L_FH] * (1.0 - np.cos(ph))
+                slope += law[L_FH] * law[L_FK] * np.sin(ph)
         fv = 0.0
         if lid != 0.0:
             fv = fld[rail, i] * (1.0 - t) + fld[rail, i + 1] * t
@@ -358,193 +347,40 @@ def travel_track(track: Track, sign: int, s_ref_m: float) -> Track:
 
 KE_REF_N_PER_M = 50e6  # track_damping's KE_0 = 50 kN/mm
 WEDGE_V0_MPS = 0.01  # friction_wedge's tanh velocity scale
-P_CURVE_MAX_N = 800e3  # the cubic curve table covers wheel loads up to 5 x 159 kN
-CURVE_DA = 0.125  # table row spacing in A = beta a (a u1 ratio of 1.2-1.5 per row)
-CURVE_DZETA = 0.0625  # node spacing in zeta = asinh(y / y_c) (cubic spline along a row)
-CURVE_N = 16  # FD nodes over half a wheelbase, at least (Richardson with 2 x CURVE_N)
-CURVE_H_MAX = 0.2  # FD spacing (1/beta units) times the cubic's local stiffening, at most
-CURVE_TAIL = 7.0  # the FD beam ends this many decay lengths past the wheel (e^-14 back)
 
 
-def _Yw_lin(A: np.ndarray) -> np.ndarray:
-    """Two-wheel Winkler wheel deflection in units of one wheel's peak: 1 + e^-A (cos + sin)."""
-    return 1.0 + np.exp(-A) * (np.cos(A) + np.sin(A))
+@dataclass(frozen=True)
+class WheelFlat:
+    """A flat on one wheel's tread (``wheel_flat``): a dip of the rolling radius once per turn,
+    the rounded flat's raised cosine ``depth/2 (1 - cos(2 pi xi / length))`` over ``xi`` in
+    [0, ``length_m``), ``xi`` the wheel's travel (m, car coordinate: axle 1's travel minus the
+    wheel's offset) less ``phase_m``, modulo ``circumference_m``. Smooth (C1) at both ends."""
 
+    wheel: int  # index in model.WHEEL_NAMES (0 = 1L)
+    length_m: float
+    depth_m: float
+    circumference_m: float
+    phase_m: float
 
-def ke_lin_N_per_m(A: np.ndarray, EI_Nm2: float, a_m: float) -> np.ndarray:
-    """Two-wheel Winkler stiffness ``P / (w(0) + w(a))`` (N/m) as a function of ``A = beta a``:
-    ``2 u / (beta Yw) = 8 EI A^3 / (a^3 Yw(A))``."""
-    A = np.asarray(A, dtype=np.float64)
-    return 8.0 * EI_Nm2 * A**3 / (a_m**3 * _Yw_lin(A))
+    def __post_init__(self) -> None:
+        if not (0 <= self.wheel < 8 and 0 < self.length_m < self.circumference_m
+                and self.depth_m >= 0 and 0 <= self.phase_m < self.circumference_m):
+            raise ValueError(f"wheel flat {self} out of range")
 
+    def edges_m(self, offset_m: float, x_lo_m: float, x_hi_m: float) -> np.ndarray:
+        """Axle-1 positions in (x_lo_m, x_hi_m) where the flat's edges reach the rail (kinks
+        of the load: the dip's curvature jumps there), the wheel ``offset_m`` behind axle 1."""
+        c = self.circumference_m
+        base = offset_m + self.phase_m
+        j = np.arange(np.floor((x_lo_m - base) / c) - 1, np.ceil((x_hi_m - base) / c) + 1)
+        x = np.concatenate([base + j * c, base + self.length_m + j * c])
+        return x[(x > x_lo_m) & (x < x_hi_m)]
 
-def A_of_KE(KE_N_per_m: np.ndarray, EI_Nm2: float, a_m: float) -> np.ndarray:
-    """``A = beta a`` of the modulus whose two-wheel Winkler stiffness is ``KE_N_per_m``
-    (bisection in log A, 60 halvings: exact to round-off; KE is increasing in A)."""
-    target = np.log(np.asarray(KE_N_per_m, dtype=np.float64))
-    lo = np.full(target.shape, np.log(0.02))
-    hi = np.full(target.shape, np.log(20.0))
-    for _ in range(60):  # vectorised over all nodes
-        mid = 0.5 * (lo + hi)
-        big = np.log(ke_lin_N_per_m(np.exp(mid), EI_Nm2, a_m)) > target
-        lo, hi = np.where(big, lo, mid), np.where(big, mid, hi)
-    return np.exp(0.5 * (lo + hi))
-
-
-def _curve_row_fd(A: float, eta: np.ndarray, N: int) -> np.ndarray:
-    """Dimensionless two-wheel cubic beam, wheel deflection prescribed: ``s`` per ``eta``.
-
-    ``Y'''' + 4 (Y + Y^3) = 8 s delta(z - A/2)`` (and its mirror at ``-A/2``), ``Y = y / y_c``,
-    ``z = beta x``, ``s = P beta / (2 u1 y_c)``; ``Y(A/2) = eta`` is imposed and ``s`` solved
-    for. Mixed finite differences (``Y`` and ``W = Y''``, 3-point each: the 5-point stencil's
-    scheme without its 1/h^4 conditioning), symmetric about the midpoint between the wheels,
-    ``Y = W = 0`` ``CURVE_TAIL`` decay lengths past the wheel; Newton on ``(Y, W, s)``, all
-    ``eta`` of a row in one block-banded solve.
-    """
-    from scipy.linalg import solve_banded
-
-    k = eta.size
-    h = 0.5 * A / N
-    M = N + int(np.ceil(CURVE_TAIL / h))
-    h2 = h * h
-    n2 = 2 * M
-    Y = np.zeros((k, M))
-    W = np.zeros((k, M))
-    s = np.zeros(k)
-    ab = np.zeros((5, k, n2))  # interleaved [Y_0, W_0, Y_1, ...]; ab[2 + i - j, j] = J[i, j]
-    ab[2] = -2.0
-    ab[0, :, 2:] = 1.0
-    ab[4, :, :-2] = 1.0
-    ab[1, :, 1::2] = -h2  # Y row i: Y_{i-1} - 2 Y_i + Y_{i+1} - h^2 W_i = 0
-    ab[0, :, 2:4] = 2.0  # mirror ghosts Y_-1 = Y_1, W_-1 = W_1
-    ab[0, :, :2] = 0.0
-    ab[4, :, -2:] = 0.0  # blocks (one eta each) uncoupled
-    ab = ab.reshape(5, k * n2)
-    ab3 = ab[3].reshape(k, n2)
-    load = np.zeros((k, n2))
-    load[:, 2 * N + 1] = 8.0 * h  # -d(residual)/ds, at W's row of the wheel
-    done = 0
-    for _ in range(60):
-        Yp = np.concatenate([Y[:, 1:2], Y, np.zeros((k, 1))], axis=1)
-        Wp = np.concatenate([W[:, 1:2], W, np.zeros((k, 1))], axis=1)
-        r = np.empty((k, n2))
-        r[:, 0::2] = Yp[:, :-2] - 2.0 * Yp[:, 1:-1] + Yp[:, 2:] - h2 * W
-        r[:, 1::2] = Wp[:, :-2] - 2.0 * Wp[:, 1:-1] + Wp[:, 2:] + 4.0 * h2 * (Y + Y**3)
-        r[:, 2 * N + 1] -= 8.0 * h * s
-        ab3[:, 0::2] = 4.0 * h2 * (1.0 + 3.0 * Y**2)  # W row i, column Y_i
-        x = solve_banded((2, 2), ab, np.column_stack([-r.ravel(), load.ravel()]),
-                         check_finite=False)
-        x1, x2 = x[:, 0].reshape(k, n2), x[:, 1].reshape(k, n2)
-        ds = (eta - Y[:, N] - x1[:, 2 * N]) / x2[:, 2 * N]  # keeps Y(A/2) = eta
-        d = x1 + ds[:, None] * x2
-        Y += d[:, 0::2]
-        W += d[:, 1::2]
-        s += ds
-        if np.all(np.abs(ds) <= 1e-10 * np.abs(s)):
-            done += 1
-            if done == 2:  # one more past the tolerance: at the round-off floor
-                return s
-    raise RuntimeError(f"cubic wheel curve: Newton did not converge at A = {A:.3f}")
-
-
-@functools.lru_cache(maxsize=1024)
-def _curve_row(j: int, n_zeta: int) -> np.ndarray:
-    """Row ``A = j CURVE_DA`` of the curve table: ``ln m`` at ``zeta = k CURVE_DZETA``,
-    k = 0..n_zeta (Richardson extrapolation of two FD resolutions, the finer grid resolving
-    the cubic's local stiffening ``(1 + 3 eta^2)^(1/4)`` at the top node)."""
-    A = j * CURVE_DA
-    zeta = CURVE_DZETA * np.arange(1, n_zeta + 1)
-    eta = np.sinh(zeta)
-    stiff = (1.0 + 3.0 * eta[-1] ** 2) ** 0.25
-    N = max(CURVE_N, int(np.ceil(0.5 * A * stiff / CURVE_H_MAX)))
-    s = (4.0 * _curve_row_fd(A, eta, 2 * N) - _curve_row_fd(A, eta, N)) / 3.0
-    return np.concatenate([[0.0], np.log(s * _Yw_lin(A) / eta)])  # m = s Yw_lin(A) / eta
-
-
-def _eta_at(A: float, s_target: float) -> float:
-    """Wheel deflection ``eta = y / y_c`` at the dimensionless load ``s_target`` on row ``A``
-    (coarse solves on zeta steps of 0.25, enough to size the table; capped at sinh 6)."""
-    zeta = 0.25 * np.arange(1, 25)
-    s = np.empty(0)
-    for lo in range(0, zeta.size, 4):  # stop once past the target: big eta costs Newton steps
-        s = np.r_[s, _curve_row_fd(A, np.sinh(zeta[lo:lo + 4]), CURVE_N)]
-        if s[-1] >= s_target:
-            break
-    return float(np.sinh(np.interp(s_target, s, zeta[:s.size])))
-
-
-@dataclass(frozen=True, eq=False)  # arrays inside
-class CubicCurve:
-    """The cubic foundation's wheel spring law under the truck's two equal wheel loads.
-
-    On uniform track of modulus ``u1`` the two wheels ``a`` apart, both at ``P``, deflect the
-    rail under each wheel by ``y``; the law ``S(y) = KE y m`` is that ``P``, with ``KE`` the
-    Winkler two-wheel stiffness of ``u1``. In units of ``1/beta`` and ``y_c`` the problem has
-    two parameters only, so ``m`` is a function of ``A = beta a`` and ``eta = |y| / y_c``:
-    one table serves every ``y_c``. Rows every ``CURVE_DA`` in ``A``, nodes every
-    ``CURVE_DZETA`` in ``zeta = asinh(eta)``; ``ln m`` from direct finite-difference solves
-    (:func:`_curve_row_fd`), interpolated by a tensor-product cubic spline (``m'(0) = 0``:
-    the law is odd; not-a-knot elsewhere), linear in ``zeta`` past the last node (the curve's
-    power law). ``table``: see :func:`_ln_multiplier`; ``A0`` its first row.
-    """
-
-    table: np.ndarray
-    A0: float
-    zeta_max: float
-
-    @property
-    def A_range(self) -> tuple[float, float]:
-        return self.A0, self.A0 + CURVE_DA * self.table.shape[0]
-
-    def multiplier(self, A: np.ndarray, eta: np.ndarray) -> np.ndarray:
-        """``m`` at ``A`` and ``eta = |y| / y_c`` (broadcast; the compiled lookup)."""
-        A, eta = np.broadcast_arrays(np.asarray(A, dtype=np.float64),
-                                     np.asarray(eta, dtype=np.float64))
-        law = np.zeros(N_LAW)
-        law[L_A0], law[L_INV_DA] = self.A0, 1.0 / CURVE_DA
-        law[L_INV_DZ], law[L_DZ] = 1.0 / CURVE_DZETA, CURVE_DZETA
-        lnm = _ln_m_many(np.ascontiguousarray(A.ravel()),
-                         np.arcsinh(np.abs(eta.ravel())), law, self.table)
-        return np.exp(lnm).reshape(A.shape)
-
-
-@numba.njit(cache=True)
-def _ln_m_many(A, zeta, law, ctab):  # pragma: no cover - compiled
-    out = np.empty(A.size)
-    for i in range(A.size):
-        out[i] = _ln_multiplier(A[i], zeta[i], law, ctab)
-    return out
-
-
-def _spline_table(A_rows: np.ndarray, lnm: np.ndarray) -> np.ndarray:
-    """The tensor-product spline coefficients of ``lnm`` (rows ``A_rows``, zeta nodes every
-    ``CURVE_DZETA``) in the layout of :func:`_ln_multiplier`."""
-    from scipy.interpolate import CubicSpline
-
-    nA, nz = lnm.shape
-    nk = nz - 1
-    zeta = CURVE_DZETA * np.arange(nz)
-    sz = CubicSpline(zeta, lnm, axis=1, bc_type=((1, np.zeros(nA)), "not-a-knot"))
-    series = np.column_stack([sz.c.transpose(2, 1, 0).reshape(nA, 4 * nk),  # [k*4 + p]
-                              lnm[:, -1], sz(zeta[-1], 1)])
-    ca = CubicSpline(A_rows, series, axis=0).c  # (q, cell, series)
-    main = ca[:, :, :4 * nk].reshape(4, nA - 1, nk, 4).transpose(1, 2, 3, 0)  # (j, k, p, q)
-    return np.ascontiguousarray(np.column_stack([main.reshape(nA - 1, 16 * nk),
-                                                 ca[:, :, 4 * nk].T, ca[:, :, 4 * nk + 1].T]))
-
-
-def cubic_curve(A_lo: float, A_hi: float, eta_max: float) -> CubicCurve:
-    """The table over ``A`` in [A_lo, A_hi] and ``eta`` up to ``eta_max`` (rows on the fixed
-    ``CURVE_DA`` lattice, one to spare each side, zeta up to a multiple of 0.5: rows are
-    cached per process and reused by other ranges). About 2 s for a survey's range."""
-    j0 = int(np.floor(A_lo / CURVE_DA)) - 1
-    j1 = max(int(np.ceil(A_hi / CURVE_DA)) + 1, j0 + 3)
-    if j0 < 2:
-        raise ValueError(f"cubic wheel curve: A = {A_lo:.3f} (u1 near 0) is below the table")
-    n_zeta = 8 * int(np.ceil(np.arcsinh(eta_max) / CURVE_DZETA / 8))
-    rows = np.array([_curve_row(j, n_zeta) for j in range(j0, j1 + 1)])  # a solve per row
-    A_rows = CURVE_DA * np.arange(j0, j1 + 1)
-    return CubicCurve(_spline_table(A_rows, rows), float(A_rows[0]), CURVE_DZETA * n_zeta)
+    def describe(self) -> dict:
+        return {"wheel": WHEEL_NAMES[self.wheel], "wheel_index": self.wheel,
+                "length_mm": self.length_m * 1e3, "depth_mm": self.depth_m * 1e3,
+                "circumference_m": self.circumference_m, "phase_m": self.phase_m,
+                "shape": "depth/2 (1 - cos(2 pi xi / length)), xi in [0, length)"}
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside
@@ -557,7 +393,8 @@ class RideLaws:
     ``KE y m(|y| / y_c; A)``, ``A`` = ``field`` (``beta a`` of the modulus whose Winkler
     stiffness is the node's KE), ``m`` from ``curve``. Damping ``c_t = c_t0 (KE / KE_0)^n``
     (``c_t0`` the vehicle's ``c_t`` when None). Secondary ``F_s = k_s dz + c_s dz' + mu_w k_s
-    dz tanh(dz' / 0.01 m/s)``, ``c_s`` the vehicle's when None.
+    dz tanh(dz' / 0.01 m/s)``, ``c_s`` the vehicle's when None. ``flat``: a wheel flat of
+    the car ridden (:class:`WheelFlat`; the validation car's only, in ``generate``).
     """
 
     contact: str = "linear"
@@ -569,6 +406,7 @@ class RideLaws:
     c_t_exponent: float = 0.0
     mu_w: float = 0.0
     c_s_Ns_per_m: float | None = None
+    flat: WheelFlat | None = None
 
     def __post_init__(self) -> None:
         if self.contact not in LAW_IDS:
@@ -605,6 +443,13 @@ class RideLaws:
         fld = np.zeros((2, 2)) if self.field is None else np.ascontiguousarray(self.field)
         if fld.shape != (2, n) and self.field is not None:
             raise ValueError(f"law field has shape {fld.shape}, track grid (2, {n})")
+        law[L_FW] = -1.0
+        if self.flat is not None:
+            f = self.flat
+            law[L_FW], law[L_FX0], law[L_FL], law[L_FH] = (f.wheel, f.phase_m, f.length_m,
+                                                           0.5 * f.depth_m)
+            law[L_FC], law[L_INV_FC] = f.circumference_m, 1.0 / f.circumference_m
+            law[L_FK] = 2.0 * math.pi / f.length_m
         ctab = np.zeros((4, 6))
         if self.curve is not None:
             law[L_A0] = self.curve.A0
@@ -624,6 +469,8 @@ class RideLaws:
                    wedge_v0_mps=WEDGE_V0_MPS,
                    c_s_Ns_per_m="vehicle c_s" if self.c_s_Ns_per_m is None
                    else self.c_s_Ns_per_m)
+        if self.flat is not None:
+            out["wheel_flat"] = self.flat.describe()
         return out
 
 
@@ -659,7 +506,7 @@ def cubic_laws(track: Track, y_c_mm: float, EI_Nm2: float, a_m: float,
         curve = CubicCurve(np.zeros((rows - 1, 16 * 8 + 8)), j0 * CURVE_DA, 8 * CURVE_DZETA)
     else:  # the softest node deflects most: its eta at P_max sizes the table (20 % spare)
         s_max = P_max_N * a_m**3 / (8.0 * EI_Nm2 * A_lo**3 * y_c)
-        curve = cubic_curve(A_lo, A_hi, 1.2 * _eta_at(A_lo, s_max))
+        curve = cubic_curve(A_lo, A_hi, 1.2 * eta_at(A_lo, s_max))
     return RideLaws(contact="cubic", field=A, y_c_m=y_c, curve=curve, **base)
 
 
@@ -690,7 +537,7 @@ def static_state(params: VehicleParams, track: Track, laws: RideLaws, x_m: float
     ``model.static_equilibrium`` for the linear law, then (void, cubic) Newton on the 19
     static equations with the law's springs (``_static_springs``)."""
     y = Model(params, track, speed).static_state(float(x_m))
-    if laws.contact == "linear":
+    if laws.contact == "linear" and laws.flat is None:
         return y
     par, tab, vtab = _packed(params, track, speed)
     law, fld, ctab = laws.packed(params, track.n)
@@ -788,6 +635,10 @@ def ride(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarra
                     time.perf_counter() - wall)
     kinks = kink_positions(track, wheel_offsets_m(params), speed[0], float(x_start_m),
                            float(x_out[-1]))
+    if laws.flat is not None:  # and to the flat's edges, so that no step jumps over it
+        edges = laws.flat.edges_m(float(wheel_offsets_m(params)[laws.flat.wheel]),
+                                  float(x_start_m), float(x_out[-1]))
+        kinks = np.unique(np.concatenate([kinks, edges]))
     t_stop = np.append(travel_time_s(kinks, speed) - t0, t_out[-1])
     t_stop = t_stop[t_stop > 0.0]
     Q = np.empty((8, x_out.size))

@@ -3,6 +3,8 @@ generator's): how each value is defined (``conventions``) and the 1 m truth ``gr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from pipeline.survey import M_PER_MI
@@ -12,12 +14,16 @@ FORMAT = "heldout-truth v1"
 GRID_PAD_M = 20.0  # the 1 m grid reaches this far past both survey ends
 
 
-def conventions(P_kN: float, body_centre_m: float, hidden: str | None,
+def conventions(P_kN: float, body_centre_m: float, hidden: str | Sequence[str] | None,
                 validation: bool = False, load_channels: bool = False,
-                simulation: bool = False) -> dict[str, str]:
+                simulation: bool = False, noise_ar1: float = 0.0,
+                stated_noise: bool = False) -> dict[str, str]:
     """Definitions of every truth value (the outside generator's wording where it applies).
 
-    ``simulation``: the rides carry the hidden effect's force laws (its simulation side)."""
+    ``hidden``: the hidden effect or effects. ``simulation``: the rides carry the hidden
+    effects' force laws (their simulation side). ``noise_ar1``: the h noise's AR(1)
+    coefficient; ``stated_noise``: survey.toml states another noise than the true one."""
+    names = set() if hidden is None else {hidden} if isinstance(hidden, str) else set(hidden)
     c = {
         "position": "s_m = true distance (m) along the track from milepost0, increasing "
                     "milepost",
@@ -54,7 +60,13 @@ def conventions(P_kN: float, body_centre_m: float, hidden: str | None,
                     "bridge deck); approach_* the soft approaches; params per rail are "
                     "[left, right]",
     }
-    if hidden == "dynamic_load":
+    if noise_ar1 > 0 or stated_noise or "sensor_drift" in names:
+        c["h"] = ("h = H_mm - yr [rail_profile: - (p(x_s) - p(x_1) - (d/a)(p(x_1) - p(x_2)))] "
+                  "[sensor_drift: + D, runs.<run>.drift_*_mm] + n; n = noise.sd_mm * x per "
+                  "rail and run, x_k = phi x_(k-1) + sqrt(1 - phi^2) e_k, x_0 = e_0, e "
+                  "white N(0, 1), phi = noise.ar1_phi (0: white); survey.toml states "
+                  "noise.stated_noise_mm; empty field = dropout")
+    if "dynamic_load" in names:
         c["yr"] = ("local-uniform: yr of a sample is the two-wheel Winkler basin of the modulus "
                    "at the sensor position, both wheels of the truck at the measuring wheel's "
                    "actual load P (runs.<run>.P_left_kN / P_right_kN, per sample)")
@@ -67,7 +79,7 @@ def conventions(P_kN: float, body_centre_m: float, hidden: str | None,
                              "sample; scipy DOP853 (pipeline.synth.loads)")
     laws = ("the hidden effect's force laws (hidden_effect.force_laws, physics.md section 3 "
             "simulation side)" if simulation else "baseline laws")
-    if load_channels and hidden == "dynamic_load":
+    if load_channels and "dynamic_load" in names:
         c["load_channels"] = ("load_left_kN / load_right_kN = the load h was made with, the "
                               "measuring wheel's actual load P + N(0, load_noise_kN)")
     elif load_channels:
@@ -84,35 +96,51 @@ def conventions(P_kN: float, body_centre_m: float, hidden: str | None,
                             "speed_mps and tags follow mapping.validation as for the other "
                             "runs")
     if simulation:
-        c["force_laws"] = _force_law_text(hidden)
-    if hidden == "void":
+        c["force_laws"] = "; ".join(_force_law_text(n) for n in sorted(names)
+                                    if n in _FORCE_LAW_TEXT) or "baseline"
+    if "sensor_drift" in names:
+        c["sensor_drift"] = ("D per rail and deflection run, independent between them: "
+                             "Ornstein-Uhlenbeck in distance travelled x (km) from the run's "
+                             "first sample, D(0) = 0, dD = -D / drift_corr_km dx + "
+                             "drift_mm_per_sqrt_km dW, sampled exactly on 1 m of travel and "
+                             "linear between; runs.<run>.drift_left_mm / _right_mm per sample")
+    if "wheel_flat" in names:
+        c["wheel_flat"] = ("the validation car's wheel flat_wheel (index in 1L 1R 2L 2R 3L 3R "
+                           "4L 4R) has a rounded flat: its rolling radius dips by depth/2 (1 - "
+                           "cos(2 pi xi / L)) for xi in [0, L) of its travel (less flat_phase "
+                           "turns, modulo pi D), which the ride feels as the rail level "
+                           "lowered by that dip under that wheel; the deflection cars have "
+                           "no flat")
+    if "void" in names:
         c["void"] = ("inside a void interval (sensor position), reaction = u*alpha*y for "
                      "y < g, u*(alpha*g + (y - g)) beyond, over the whole beam "
                      "(local-uniform); elsewhere Winkler")
-    if hidden == "cubic_foundation":
+    if "cubic_foundation" in names:
         c["cubic"] = ("reaction u1*y + u3*y^3 with u3 = u1 / y_c^2, u1 = grid u; "
                       "solve_bvp two-wheel solution at the run's nominal load")
     return c
 
 
+_FORCE_LAW_TEXT = {
+    "cubic_foundation": "wheel spring law S(y) = KE y m(|y|/y_c; A): the two-wheel cubic "
+                        "basin's load-deflection curve (both wheels of the truck at S) of "
+                        "the modulus u1 whose Winkler two-wheel KE is the node's smoothed "
+                        "KE (A = beta a of u1), from direct finite-difference solves "
+                        "(curve.CubicCurve); A linear between nodes",
+    "void": "wheel spring law alpha KE y for y < g, alpha KE g + KE (y - g) beyond; g = "
+            "the void interval's gap per rail on the fine-grid nodes inside it (s_start_m "
+            "to s_end_m, wheel position), 0 elsewhere, smoothed like KE (smooth_stiffness, "
+            "1 m)",
+    "track_damping": "damping under each wheel c_t = c_t0 (KE / 50 kN/mm)^n, KE the "
+                     "smoothed track KE at the wheel",
+    "friction_wedge": "secondary F_s = k_s dz + c_s dz' + mu_w k_s dz tanh(dz' / 0.01 "
+                      "m/s), c_s = the hidden c_s (vehicle.toml keeps the car's own)",
+}
+
+
 def _force_law_text(hidden: str | None) -> str:
     """The simulation side of ``hidden`` as the rides apply it (pipeline.synth.loads)."""
-    text = {
-        "cubic_foundation": "wheel spring law S(y) = KE y m(|y|/y_c; A): the two-wheel cubic "
-                            "basin's load-deflection curve (both wheels of the truck at S) of "
-                            "the modulus u1 whose Winkler two-wheel KE is the node's smoothed "
-                            "KE (A = beta a of u1), from direct finite-difference solves "
-                            "(loads.CubicCurve); A linear between nodes",
-        "void": "wheel spring law alpha KE y for y < g, alpha KE g + KE (y - g) beyond; g = "
-                "the void interval's gap per rail on the fine-grid nodes inside it (s_start_m "
-                "to s_end_m, wheel position), 0 elsewhere, smoothed like KE (smooth_stiffness, "
-                "1 m)",
-        "track_damping": "damping under each wheel c_t = c_t0 (KE / 50 kN/mm)^n, KE the "
-                         "smoothed track KE at the wheel",
-        "friction_wedge": "secondary F_s = k_s dz + c_s dz' + mu_w k_s dz tanh(dz' / 0.01 "
-                          "m/s), c_s = the hidden c_s (vehicle.toml keeps the car's own)",
-    }
-    return text.get(hidden or "", "baseline")
+    return _FORCE_LAW_TEXT.get(hidden or "", "baseline")
 
 
 def feature_record(f: Feature, milepost0: float) -> dict:
