@@ -20,7 +20,7 @@ from scipy.integrate import quad
 
 from pipeline.errors import SurveyError
 from pipeline.survey import M_PER_MI, check_id, content_sha256, open_survey
-from pipeline.synth import HIDDEN_EFFECTS, fields, parse_hidden, synth_survey
+from pipeline.synth import ALL_EFFECTS, HIDDEN_EFFECTS, fields, parse_hidden, synth_survey
 from pipeline.synth import deflection as dfl
 from pipeline.synth import loads as ld
 from pipeline.synth.generate import build_track
@@ -389,7 +389,11 @@ def test_parse_hidden():
             parse_hidden(bad)
     assert set(HIDDEN_EFFECTS) == {"dynamic_load", "cubic_foundation", "void", "rail_profile",
                                    "track_damping", "friction_wedge"}
-    assert set(ACTS_ON) == set(HIDDEN_EFFECTS)  # every effect is dispatched somewhere
+    assert set(ACTS_ON) == set(ALL_EFFECTS)  # every effect is dispatched somewhere
+    assert set(ALL_EFFECTS) - set(HIDDEN_EFFECTS) == {"sensor_drift", "wheel_flat"}
+    # the separator of the pipeline's --effects, and its parameter names, work too
+    assert parse_hidden("void:g_mm=1.5") == ("void", {"g": 1.5})
+    assert parse_hidden("cubic_foundation:y_c_mm=4") == ("cubic_foundation", {"y_c": 4.0})
     # the rides carry exactly the effects physics.md gives a simulation side
     sim = {h for h in HIDDEN_EFFECTS if "simulation" in ACTS_ON[h]}
     assert sim == {"cubic_foundation", "void", "track_damping", "friction_wedge"}

@@ -33,6 +33,7 @@ from pipeline.chain import ChainOptions, simulation_setup
 from pipeline.effects.registry import make_effects
 from pipeline.simulate import Layout
 from pipeline.survey import M_PER_MI, RailConfig, open_survey
+from pipeline.synth import curve as curve_mod
 from pipeline.synth import deflection as dfl
 from pipeline.synth import fields, synth_survey
 from pipeline.synth import loads as ld
@@ -40,7 +41,13 @@ from pipeline.synth.generate import build_track, plan_validation
 from pipeline.synth.hidden import resolve_params, simulation_laws
 from pipeline.vehicle.integrate import lowpass_25hz, simulate
 from pipeline.vehicle.laws import laws_for_effects
-from pipeline.vehicle.model import BASELINE_LAWS, WHEEL_NAMES, Track, wheel_offsets_m
+from pipeline.vehicle.model import (
+    BASELINE_LAWS,
+    WHEEL_NAMES,
+    Track,
+    static_equilibrium,
+    wheel_offsets_m,
+)
 from pipeline.vehicle.params import hopper286k
 
 KM, SEED = 1.0, 11
@@ -444,13 +451,13 @@ def test_cubic_curve_against_direct_solves():
     moduli and loads off its nodes: S(y_wheel(P)) = P to 2e-5 (measured 4e-6; 1e-5 is 1.6 N
     at 159 kN). A y_c-free table: two y_c values use the same one."""
     beta = lambda u: (u * 1e6 / (4 * EI)) ** 0.25  # noqa: E731
-    curve = ld.cubic_curve(beta(8.0) * A_M, beta(200.0) * A_M, 4.0)
+    curve = curve_mod.cubic_curve(beta(8.0) * A_M, beta(200.0) * A_M, 4.0)
     worst = 0.0
     for u in (8.7, 31.3, 147.0):
         A = beta(u) * A_M
         for P, yc in ((60.0, 3.0), (159.0, 3.0), (320.0, 3.0), (159.0, 6.0)):
             yw, _, _ = dfl.cubic_solve_direct(u, P, yc, EI, A_M, 1.22, tol=1e-8)
-            S = ld.ke_lin_N_per_m(A, EI, A_M) * yw * 1e-3 * curve.multiplier(A, yw / yc)
+            S = curve_mod.ke_lin_N_per_m(A, EI, A_M) * yw * 1e-3 * curve.multiplier(A, yw / yc)
             worst = max(worst, abs(S / (P * 1e3) - 1))
     assert worst < 2e-5
     assert curve.multiplier(1.7, 0.0) == 1.0  # S'(0) = KE exactly
@@ -497,3 +504,162 @@ def test_cubic_matches_the_pipeline(cubic, clean, setup, pipe_clean):
     # measured: with 0.478 = floor, without 3.08, effect residual 0.04 % of 3 kN
     assert c["effect_resid"] < 0.05
     assert c["with"] < 1.02 * c["floor"] and c["without"] > 3 * c["with"]
+
+
+# ------------------------------------------------------------------ two effects on the rides
+
+
+def pipeline_pair(sv: Survey, st: Setup, wedge_spec: str, contact_effect) -> dict:
+    """The pipeline's predictions of a survey's validation loads with the wedges and a
+    contact law together, and with each alone: its own implementation of both
+    (chain.simulation_setup's ForceLaws and c_s for the wedges, laws_for_effects' track
+    fields for the contact law on top of them)."""
+    vehicle, wedge_laws = simulation_setup(open_survey(sv.root),
+                                           ChainOptions(effects=(wedge_spec,)))
+    kw = {"EI_Nm2": EI, "axle_spacing_m": A_M}
+    both = laws_for_effects([contact_effect], st.trk, st.layout, st.u_MPa[0], st.u_MPa[1],
+                            base_laws=wedge_laws, **kw)
+    alone = laws_for_effects([contact_effect], st.trk, st.layout, st.u_MPa[0], st.u_MPa[1],
+                             **kw)
+    return {"both": pipeline_Qf(st, vehicle, both.laws, both.track),
+            "contact only": pipeline_Qf(st, CAR, alone.laws, alone.track),
+            "wedges only": pipeline_Qf(st, vehicle, wedge_laws)}
+
+
+def check_pair(pair: Survey, clean: Survey, pred: dict, pipe_clean: np.ndarray) -> dict:
+    """RMSE (kN) of each prediction to the pair's loads, beside the floor (the pipeline's
+    RMSE to the clean survey: the same 0.5 kN of filtered noise and integration error)."""
+    fit = {k: rms(pair.Qf - v) for k, v in pred.items()}
+    fit["floor"] = rms(clean.Qf - pipe_clean)
+    print({k: round(v, 3) for k, v in fit.items()})
+    return fit
+
+
+@pytest.fixture(scope="module")
+def cubic_wedge(out) -> Survey:
+    return make(out, "cubic_wedge", ["cubic_foundation", "friction_wedge"],
+                {"cubic_foundation": {"y_c": Y_C}, "friction_wedge": {"mu_w": MU_W, "c_s": 0.0}})
+
+
+def test_cubic_foundation_with_friction_wedges(cubic_wedge, cubic, clean, setup, pipe_clean):
+    """A basin effect with simulation laws: the rides carry the cubic contact law and the
+    wedges at once, h is the cubic survey's. The pipeline with both effects predicts the
+    validation loads to the floor; with either alone it cannot (measured: both = floor
+    0.48 kN, cubic only 14 kN, wedges only 3 kN)."""
+    tr = cubic_wedge.truth
+    fl = tr["hidden_effect"]["force_laws"]
+    assert fl["contact"] == "cubic" and fl["y_c_mm"] == Y_C and fl["mu_w"] == MU_W
+    assert tr["hidden_effect"]["validation_forced"] is False  # asked for anyway
+    assert pl.read_csv(cubic_wedge.root / "deflection.csv").equals(
+        pl.read_csv(cubic.root / "deflection.csv"))  # the wedges leave h alone
+    fit = check_pair(cubic_wedge, clean, pipeline_pair(
+        cubic_wedge, setup, f"friction_wedge:mu_w={MU_W},c_s=0",
+        make_effects([f"cubic_foundation:y_c_mm={Y_C}"])[0]), pipe_clean)
+    assert fit["both"] < 1.05 * fit["floor"]
+    assert min(fit["contact only"], fit["wedges only"]) > 3 * fit["both"]
+
+
+@pytest.fixture(scope="module")
+def void_wedge(out) -> Survey:
+    return make(out, "void_wedge", ["void", "friction_wedge"],
+                {"void": {"g": G_MM}, "friction_wedge": {"mu_w": MU_W, "c_s": 0.0}},
+                validation=False)
+
+
+def test_void_with_friction_wedges(void_wedge, void, clean, setup, pipe_clean):
+    """void + friction_wedge: the same intervals as the void survey (its draws), its h, and
+    the validation run turned on for the wedges (no other place to show); the pipeline needs
+    both to predict the loads (measured: both = floor, void only 14 kN, wedges only 0.6)."""
+    tr = void_wedge.truth
+    assert tr["hidden_effect"]["validation_forced"] is True and tr["validation_run_id"]
+    assert tr["hidden_effect"]["params"]["intervals"] == \
+        void.truth["hidden_effect"]["params"]["intervals"]
+    assert pl.read_csv(void_wedge.root / "deflection.csv").equals(
+        pl.read_csv(void.root / "deflection.csv"))
+    intervals = [(v["milepost_start"], v["milepost_end"], *v["params"]["g_mm"])
+                 for v in tr["hidden_effect"]["params"]["intervals"]]
+    effect = make_effects([f"void:g_mm={G_MM},alpha=0.2"])[0]
+    effect.intervals = effect.parse_intervals(intervals, "test")
+    fit = check_pair(void_wedge, clean, pipeline_pair(
+        void_wedge, setup, f"friction_wedge:mu_w={MU_W},c_s=0", effect), pipe_clean)
+    assert fit["both"] < 1.05 * fit["floor"]
+    assert fit["contact only"] > 3 * fit["both"] and fit["wedges only"] > 1.1 * fit["both"]
+
+
+# ------------------------------------------------------------------ wheel_flat (outside)
+
+FLAT = {"flat_length_mm": 60.0, "flat_wheel": 3}  # 2R, a 2.4 in flat (the AAR limit: 2.5)
+
+
+@pytest.fixture(scope="module")
+def flat(out) -> Survey:
+    # validation not asked for: the flat is on the validation car, which is turned on
+    return make(out, "flat", "wheel_flat", FLAT, validation=False)
+
+
+def test_wheel_flat_impacts_once_per_turn(flat, clean, setup):
+    """The flat wheel's load change is a train of impacts every wheel circumference pi D
+    (2.873 m) of travel: resampled onto travel (2 cm) the change's spectrum is a comb of
+    lines at n / (pi D), and of all trial circumferences 1.5-5 m (0.5 mm steps) the comb of
+    the true one collects the most power (within 0.1 %; measured 0.01 %, 78 x the median
+    trial). Only the flat wheel and its axle-mate on the side frame (through the frame)
+    change; the other trucks' wheels do not, nor the mean load; the deflection car has no
+    flat (its h is the clean survey's)."""
+    tr = flat.truth
+    rec = tr["hidden_effect"]
+    assert rec["in_catalogue"] is False and rec["acts_on"] == ["vehicle"]
+    assert rec["validation_forced"] is True
+    p = rec["params"]
+    assert p["flat_depth_mm"] == pytest.approx(60.0 ** 2 / (8 * 914.4))  # the chord: 0.49 mm
+    C = np.pi * p["flat_diameter_m"]
+    assert tr["runs"]["validation"]["simulation"]["force_laws"]["wheel_flat"]["wheel"] == "2R"
+    assert pl.read_csv(flat.root / "deflection.csv").equals(
+        pl.read_csv(clean.root / "deflection.csv"))
+    d = flat.Q_kN - clean.Q_kN  # unfiltered: the impacts are 2-3 ms long
+    rm = np.sqrt(np.mean(d ** 2, axis=1))
+    print("rms change per wheel (kN)", rm.round(3), "max", np.abs(d).max(axis=1).round(1))
+    assert np.abs(d[3]).max() > 30.0 and rm[3] > 2.0  # measured 99 and 5.7 kN
+    assert rm[1] < 0.3 * rm[3]  # the axle-mate, through the side frame: 0.8 kN
+    assert np.all(rm[[0, 2, 4, 5, 6, 7]] < 0.01)  # the rounding of two 3-dp files
+    assert abs(d[3].mean()) < 0.05  # the car's weight is where it was
+    dx = 0.02
+    grid = np.arange(setup.X[0], setup.X[-1], dx)
+    y = np.interp(grid, setup.X, d[3])
+    F = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(y.size))) ** 2
+    k = np.fft.rfftfreq(y.size, dx)
+    trial = np.arange(1.5, 5.0, 0.0005)
+    comb = np.array([np.interp(np.arange(1, 11) / c, k, F).sum() for c in trial])
+    best = trial[np.argmax(comb)]
+    assert abs(best / C - 1) < 1e-3
+    assert comb.max() > 20 * np.median(comb)
+
+
+def test_wheel_flat_at_creeping_speed_is_static_equilibrium():
+    """At 5 mm/s a 200 mm, 5 mm flat takes 40 s to pass (body modes 1-3 Hz, wheel on track
+    40 Hz): every output is the static equilibrium of model.static_equilibrium (a linear
+    solve, another code) with the flat wheel's rail level lowered by the tread's dip there,
+    depth/2 (1 - cos(2 pi xi / L)). Statically the three-piece truck's side frame shares the
+    nest's load equally between its wheels whatever their levels, so only the soft spring
+    nest feels the dip: a change of 1.4 kN, reproduced within 10 N (measured 1 N: the wheel
+    follows the dip, so the track damper, on z_w' - r' v, hardly works)."""
+    x = np.arange(-40.0, 40.0, 0.25)
+    KE = np.full(x.size, 60.0)
+    tr = Track(-40.0, 0.25, KE, KE, np.zeros(x.size), np.zeros(x.size))
+    C, L, depth, phase = np.pi * 0.9144, 0.2, 5e-3, 0.3
+    fl = ld.WheelFlat(wheel=3, length_m=L, depth_m=depth, circumference_m=C, phase_m=phase)
+    sp = (np.arange(-40.0, 40.0, 1.0), np.full(80, 0.005))
+    off = wheel_offsets_m(CAR)
+    x_out = off[3] + phase + np.linspace(-0.05, 0.25, 31)  # the flat wheel crosses its flat
+    res = ld.ride(CAR, tr, sp, float(x_out[0]) - 0.05, x_out, laws=ld.RideLaws(flat=fl))
+    Q_static = np.empty_like(res.Q_N)
+    for i, X in enumerate(x_out):
+        r = np.zeros(8)
+        xi = (X - off[3] - phase) % C
+        r[3] = depth / 2 * (1 - np.cos(2 * np.pi * xi / L)) if xi < L else 0.0
+        q = static_equilibrium(CAR, 60e6, r)
+        Q_static[:, i] = 60e6 * (q[11:] - r)
+    drop = Q_static[3].max() - Q_static[3].min()
+    err = np.abs(res.Q_N - Q_static).max()
+    print("static change", drop, "ride - static", err)
+    assert drop > 1e3  # N
+    assert err < 10.0
