@@ -210,9 +210,9 @@ def test_cli_diagnoses_a_published_survey_and_publishes_the_rows(tmp_path, capsy
     wh_dir = tmp_path / "wh"
     options = chain.ChainOptions()
     key = chain.processing_key(content_sha256(root), options)
-    work = wh_dir.resolve() / "_work" / "SYN-13-rail_profile" / key[:16]
+    work = wh_dir.resolve() / "_work" / root.name / key[:16]
     chain.SurveyChain(simulate=False).run(root, work, wh_dir)
-    assert main(["diagnose", "SYN-13-rail_profile", "--warehouse", str(wh_dir), "--json",
+    assert main(["diagnose", root.name, "--warehouse", str(wh_dir), "--json",
                  "--candidates", "rail_profile,dynamic_load"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert [r["effect"] for r in rows if r["verdict"] == "missing"] == ["rail_profile"]

@@ -41,7 +41,7 @@ PNG_PREFIX = "data:image/png;base64,"
 @pytest.fixture(scope="module")
 def built(tmp_path_factory) -> dict:
     tmp = tmp_path_factory.mktemp("report")
-    folder = synth_survey(tmp / "in", km=3.0, seed=15, passes=False)
+    folder = synth_survey(tmp / "in", km=3.0, seed=15, passes=False, survey_id=SURVEY)
     SurveyChain().run(folder, tmp / "work", tmp / "wh")
     out = tmp / "report.html"
     assert main(["report", SURVEY, "--warehouse", str(tmp / "wh"), "-o", str(out),
