@@ -390,7 +390,8 @@ def test_parse_hidden():
     assert set(HIDDEN_EFFECTS) == {"dynamic_load", "cubic_foundation", "void", "rail_profile",
                                    "track_damping", "friction_wedge"}
     assert set(ACTS_ON) == set(ALL_EFFECTS)  # every effect is dispatched somewhere
-    assert set(ALL_EFFECTS) - set(HIDDEN_EFFECTS) == {"sensor_drift", "wheel_flat"}
+    assert set(ALL_EFFECTS) - set(HIDDEN_EFFECTS) == {"sensor_drift", "wheel_flat",
+                                                      "curve_load_transfer"}
     # the separator of the pipeline's --effects, and its parameter names, work too
     assert parse_hidden("void:g_mm=1.5") == ("void", {"g": 1.5})
     assert parse_hidden("cubic_foundation:y_c_mm=4") == ("cubic_foundation", {"y_c": 4.0})

@@ -386,3 +386,67 @@ def test_cli_hides_several_effects(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cubic_foundation and void" in err[0]
     assert not (tmp_path / "x").exists()
+
+
+# ------------------------------------------------------------------ curve_load_transfer
+
+
+def transfer_closed(truth: dict, s_truck: np.ndarray, v_mps: np.ndarray) -> np.ndarray:
+    """The share of the static load moved to the left rail, from the truth's curves (degree,
+    linear spirals) and parameters, written out here: 2 h (kappa v^2 - g e / s) / (g s)."""
+    deg = np.zeros_like(s_truck)
+    for f in truth["features"]:
+        if f["kind"] == "curve":
+            p = f["params"]
+            ramp = np.minimum(s_truck - f["s_start_m"], f["s_end_m"] - s_truck) / p["spiral_m"]
+            deg += p["degree"] * np.clip(ramp, 0.0, 1.0)
+    kappa = np.sin(np.radians(deg) / 2) / 15.24
+    p = truth["hidden_effect"]["params"]
+    g, s = 9.81, 1.5
+    cant = np.clip(s * kappa * p["transfer_balance_speed_mps"] ** 2 / g, -0.1524, 0.1524)
+    return 2 * p["transfer_h_cg_m"] * (kappa * v_mps ** 2 - g * cant / s) / (g * s)
+
+
+@pytest.fixture(scope="module")
+def transfer(out, surveys) -> tuple:
+    root = synth_survey(out / "h", km=KM, seed=SEED, hidden="curve_load_transfer",
+                        geometry=False)
+    return (root, *load(root))
+
+
+def test_curve_load_transfer_moves_the_measuring_wheels_load_in_curves(transfer, surveys):
+    """h - h(clean) is the Winkler basin at the measuring wheel's load with the transfer
+    minus at the nominal load; the transfer (the test's own closed form at the leading truck's
+    centre, a/2 behind axle 1, and the logged speed over the odometer's scale, away from the
+    odometer's slips) moves load to the outer rail above the balance speed and to the inner
+    one below it, in curves only."""
+    _, _, clean = surveys["clean"]
+    _, truth, logs = transfer
+    assert truth["hidden_effect"]["acts_on"] == ["transfer"]
+    assert truth["hidden_effect"]["in_catalogue"] is False
+    track, _ = build_track(SEED, KM * 1000, truth["mapping"]["deflection"]["milepost0"],
+                           None, {})
+    peaks = {}
+    for run, key in (("main", "deflection"), ("pass_", "pass_")):
+        m, rec = truth["mapping"][key], truth["runs"][run]
+        P0 = m["nominal_wheel_kN"]
+        s = np.interp(logs[run]["odometer_m"].to_numpy(), *odometer_table(m, KM))
+        v = logs[run]["speed_mps"].to_numpy() / m["odometer_scale"]
+        dq = transfer_closed(truth, s - m["sign"] * A / 2, v) * P0
+        slip = np.zeros(s.size, bool)  # the logged speed is not the true one in a slip
+        for sl in m["slips"]:
+            slip |= np.abs(s - sl["s_m"]) <= sl["length_m"] + 1.0
+        err = np.abs(np.array(rec["transfer_left_kN"]) - dq)[~slip]
+        assert np.max(err) < 0.01  # kN
+        P = np.stack([P0 + dq, P0 - dq])
+        assert np.max(np.abs(np.array(rec["P_left_kN"]) - P[0])[~slip]) < 0.01
+        u = track.u_at(s + m["sign"] * D)
+        dh = h(logs, run) - h(clean, run)
+        expect = -(yr_closed(u, P) - yr_closed(u, P0))
+        ok = np.isfinite(dh) & ~slip
+        assert np.max(np.abs(dh[ok] - expect[ok])) < 5e-4  # two 4-dp h, the speed's 4 dp
+        straight = np.abs(transfer_closed(truth, s - m["sign"] * A / 2, v)) == 0.0
+        assert straight.mean() > 0.3 and np.all(np.abs(dh[:, straight][ok[:, straight]]) < 2e-4)
+        peaks[run] = dq[np.argmax(np.abs(dq))]
+    # the runs go at different speeds: the same curves, another transfer
+    assert abs(peaks["main"] - peaks["pass_"]) > 2.0  # kN

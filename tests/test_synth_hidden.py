@@ -663,3 +663,32 @@ def test_wheel_flat_at_creeping_speed_is_static_equilibrium():
     print("static change", drop, "ride - static", err)
     assert drop > 1e3  # N
     assert err < 10.0
+
+
+# ------------------------------------------------------------------ curve_load_transfer
+
+
+def test_curve_load_transfer_on_the_validation_loads(out, clean, setup):
+    """Every wheel of the instrumented car gains (left rail) or loses (right) delta times its
+    static load, delta from its own truck's centre (a/2 and a/2 + 2 l_c behind axle 1) at
+    the car's true speed: Q - Q(clean) is that to the rounding of two 3-dp files; over the
+    0.66 deg curve of this track at 25-30 m/s about 10 kN."""
+    from pipeline.synth.curving import transfer_share
+
+    sv = make(out, "transfer", "curve_load_transfer",
+              {"transfer_h_cg_m": 2.0, "transfer_balance_speed_mps": 12.0})
+    assert any("validation" in a for a in sv.truth["hidden_effect"]["acted_on"])
+    plan = plan_validation(SEED, sv.truth["validation_run_id"],
+                           sv.truth["mapping"]["validation"]["direction"], KM * 1000, KM)
+    track, _ = build_track(SEED, KM * 1000, sv.truth["mapping"]["validation"]["milepost0"],
+                           None, {})
+    v = plan.true_speed_mps(setup.s)
+    static = CAR.static_wheel_load_N * 1e-3
+    d = sv.Q_kN - clean.Q_kN
+    for truck, behind in enumerate((A_M / 2, A_M / 2 + 2 * CAR.l_c)):
+        share = transfer_share(track.curvature_deg_at(setup.s - setup.sign * behind), v, 2.0,
+                               12.0)
+        for k in range(4 * truck, 4 * truck + 4):
+            expect = (1 if k % 2 == 0 else -1) * share * static
+            assert np.max(np.abs(d[k] - expect)) < 2e-3, WHEEL_NAMES[k]
+    assert np.abs(d).max() > 5.0

@@ -25,6 +25,7 @@ from pipeline.synth import deflection as dfl
 from pipeline.synth import fields, odometer, profile, truth
 from pipeline.synth import loads as ld
 from pipeline.synth import writer as wr
+from pipeline.synth.curving import wheel_transfer_kN
 from pipeline.synth.hidden import (
     ACTS_ON,
     HIDDEN_EFFECTS,
@@ -95,13 +96,18 @@ def acted_on(hidden: str | Sequence[str] | None, laws: ld.RideLaws | None, valid
     """What the hidden effect(s) changed in the folder (the truth's ``acted_on``); ``laws``:
     the rides' force laws of their simulation side (None: none)."""
     out = []
-    if any(acts_on(hidden, w) for w in ("basin", "h_term", "load", "sensor")):
+    shift = "the wheel loads shifted between the rails in curves"
+    if any(acts_on(hidden, w) for w in ("basin", "h_term", "load", "sensor", "transfer")):
         how = [text for w, text in (("basin", "yr basin"),
-                                    ("sensor", "the sensor's drift, drawn for each run"))
+                                    ("sensor", "the sensor's drift, drawn for each run"),
+                                    ("transfer", shift))
                if acts_on(hidden, w)]
         out.append("h of the deflection runs" + (f" ({', '.join(how)})" if how else ""))
     if acts_on(hidden, "load") and load_channels:
         out.append("load channels (the actual load)")
+    if acts_on(hidden, "transfer"):
+        out += ([f"validation wheel_loads.csv ({shift})"] if validation else []) + (
+            [f"load channels ({shift})"] if load_channels else [])
     if laws is not None:
         if validation:
             out.append("validation wheel_loads.csv (the instrumented car's ride)")
@@ -147,6 +153,16 @@ def _hidden_records(effects: Mapping[str, dict], laws: ld.RideLaws | None,
             rec["force_laws"] = laws.describe()
         rec["validation_forced"] = validation_forced
     return rec, each
+
+
+def _transfer(track: Track, car, params: dict | None) -> Callable | None:
+    """curve_load_transfer's loads on every wheel of ``car`` (kN) as a function of axle 1's
+    position, speed and direction; None when not hidden."""
+    if params is None:
+        return None
+    trucks = (car.axle_spacing_m / 2, car.axle_spacing_m / 2 + 2 * car.l_c)
+    return lambda s, v, sign: wheel_transfer_kN(track.curvature_deg_at, s, sign, v, trucks,
+                                                car.static_wheel_load_N * 1e-3, params)
 
 
 def _wheel_flat(params: dict) -> ld.WheelFlat:
@@ -331,7 +347,8 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
         vplan = plan_validation(seed, run_id, direction, length, km)
         mapping["validation"], runs["validation"] = write_validation(
             root / "validation" / run_id, vplan, tags, vtrack, car, milepost0,
-            date + dt.timedelta(days=1), seed, gzip, progress, vlaws)
+            date + dt.timedelta(days=1), seed, gzip, progress, vlaws,
+            _transfer(track, car, effects.get("curve_load_transfer")))
         vehicles["validation"] = wr.vehicle_dict(car)
     mapping["missing_tag_id"] = tags[missing]["tag_id"]
     mapping["misread_tag"] = misread_rec

@@ -17,7 +17,7 @@ from pipeline.vehicle.params import VehicleParams
 
 HIDDEN_EFFECTS = ("dynamic_load", "cubic_foundation", "void", "rail_profile", "track_damping",
                   "friction_wedge")
-OUTSIDE_EFFECTS = ("sensor_drift", "wheel_flat")
+OUTSIDE_EFFECTS = ("sensor_drift", "wheel_flat", "curve_load_transfer")
 ALL_EFFECTS = HIDDEN_EFFECTS + OUTSIDE_EFFECTS
 
 # Where each effect acts in the generator (the dispatch generate.py follows):
@@ -31,6 +31,8 @@ ALL_EFFECTS = HIDDEN_EFFECTS + OUTSIDE_EFFECTS
 #                (noise.drift_mm: sensor_drift)
 #   "vehicle"    a defect of the instrumented validation car, in its ride only
 #                (loads.RideLaws.flat: wheel_flat)
+#   "transfer"   every car's wheel loads shifted between the rails in curves, quasi-static
+#                (curving.py: curve_load_transfer): the measuring wheels' P of h, the rides'
 ACTS_ON: dict[str, frozenset[str]] = {
     "dynamic_load": frozenset({"load"}),
     "cubic_foundation": frozenset({"basin", "simulation"}),
@@ -40,6 +42,7 @@ ACTS_ON: dict[str, frozenset[str]] = {
     "friction_wedge": frozenset({"simulation"}),
     "sensor_drift": frozenset({"sensor"}),
     "wheel_flat": frozenset({"vehicle"}),
+    "curve_load_transfer": frozenset({"transfer"}),
 }
 # name -> f(params) -> the spec of the rides' force laws (loads.ride_laws' keys). The void
 # intervals come from the truth track (generate.build_track), not from the parameters.
@@ -94,6 +97,10 @@ PARAMS: dict[str, dict[str, tuple]] = {
         "flat_wheel": ("-", 0, 7, (0.0, 8.0)),  # index in WHEEL_NAMES (1L 1R 2L .. 4R)
         "flat_phase": ("-", 0.0, 1.0, (0.0, 1.0)),  # share of a turn at the ride's origin
         "flat_diameter_m": ("m", 0.5, 1.3, None),  # default 0.9144 (36 in)
+    },
+    "curve_load_transfer": {
+        "transfer_h_cg_m": ("m", 0.5, 3.0, (1.8, 2.4)),  # effective roll height of the car
+        "transfer_balance_speed_mps": ("m/s", 0.0, 40.0, (10.0, 16.0)),  # of the cant
     },
 }
 INTEGER_PARAMS = {"count", "flat_wheel"}

@@ -15,6 +15,7 @@ from pipeline.synth import deflection as dfl
 from pipeline.synth import fields, odometer, profile, truth
 from pipeline.synth import loads as ld
 from pipeline.synth import writer as wr
+from pipeline.synth.curving import wheel_transfer_kN
 from pipeline.synth.hidden import acts_on
 from pipeline.synth.noise import AR1Noise, drift_mm
 from pipeline.synth.streams import CHUNK_SAMPLES
@@ -86,6 +87,19 @@ def write_run(folder: Path, plan: odometer.RunPlan, track: Track, basin: Basin, 
             logged = ridden
             run_rec["actual_load_left_kN"] = truth.rounded(logged[0], 3)
             run_rec["actual_load_right_kN"] = truth.rounded(logged[1], 3)
+    if "curve_load_transfer" in effects:  # the measuring wheels' share, quasi-static
+        s_all = plan.sample_s_m(0, n)
+        dq = wheel_transfer_kN(track.curvature_deg_at, s_all, sign, plan.true_speed_mps(s_all),
+                               (body_front, body_rear), P_kN, effects["curve_load_transfer"])
+        dq = dq[:2]  # 1L, 1R
+        if logged is not None:  # the load cells feel it too
+            logged = logged + dq
+            run_rec["actual_load_left_kN"] = truth.rounded(logged[0], 3)
+            run_rec["actual_load_right_kN"] = truth.rounded(logged[1], 3)
+        loads = (P_kN if loads is None else loads) + dq
+        run_rec["P_left_kN"] = truth.rounded(loads[0], 3)
+        run_rec["P_right_kN"] = truth.rounded(loads[1], 3)
+        run_rec["transfer_left_kN"] = truth.rounded(dq[0], 3)
     drift = None  # sensor_drift: this run's drift of the reading at every sample (2, n)
     if "sensor_drift" in effects:
         p = effects["sensor_drift"]
@@ -173,13 +187,15 @@ def plan_validation(seed: int, run_id: str, direction: str, length_m: float, km:
 def write_validation(folder: Path, plan: odometer.RunPlan, tags: list[dict],
                      vtrack: VehicleTrack, car: VehicleParams, milepost0: float, date: dt.date,
                      seed: int, gz: bool, progress: Callable | None,
-                     laws: ld.RideLaws | None = None) -> tuple[dict, dict]:
+                     laws: ld.RideLaws | None = None,
+                     transfer: Callable | None = None) -> tuple[dict, dict]:
     """validation/<run_id>/: run.toml, vehicle.toml, wheel_loads.csv (500 Hz), tags.csv.
 
     The loads are the reference ride of ``car`` over ``vtrack`` at the plan's true speed with
     the force laws ``laws`` (a simulation-side hidden effect; None: the baseline), plus
     N(0, LOAD_NOISE_KN) per wheel and sample. vehicle.toml is ``car`` as written (the
-    hidden effect is not in it). Returns the truth's mapping and runs records of the run.
+    hidden effect is not in it). ``transfer(s_m, v_mps, sign) -> (8, n) kN``: loads added to
+    the ride's (curve_load_transfer). Returns the truth's mapping and runs records of the run.
     """
     folder.mkdir(parents=True)
     n = int(np.floor(plan.t_s[-1] / VALIDATION_DT_S + 1e-9)) + 1
@@ -188,6 +204,8 @@ def write_validation(folder: Path, plan: odometer.RunPlan, tags: list[dict],
     res = ld.run_loads(car, vtrack, s, plan.sign, plan.s_first_m, (plan.tau_m, plan.v_mps),
                        progress=stage(progress, "validation"), laws=laws)
     Q_kN = res.Q_N * 1e-3
+    if transfer is not None:
+        Q_kN += transfer(s, plan.true_speed_mps(s), plan.sign)
     rng = _rng(seed, "validation_noise")
     cols = {f"Q_{w}_kN": 3 for w in WHEEL_NAMES}
     decimals = {"t_s": 4, "odometer_m": 4, "speed_mps": 4, **cols}

@@ -111,6 +111,16 @@ def conventions(P_kN: float, body_centre_m: float, hidden: str | Sequence[str] |
                            "turns, modulo pi D), which the ride feels as the rail level "
                            "lowered by that dip under that wheel; the deflection cars have "
                            "no flat")
+    if "curve_load_transfer" in names:
+        c["curve_load_transfer"] = (
+            "every wheel of every car gains delta * its static load on the left rail and "
+            "loses it on the right (quasi-static), delta = 2 h a_u / (g s), a_u = kappa v^2 - "
+            "g e / s, e = min(s kappa v_b^2 / g, 6 in) (the cant, not in geometry.csv), s = "
+            "1.5 m, h = transfer_h_cg_m, v_b = transfer_balance_speed_mps, kappa the signed "
+            "curvature (1/m, + to the right of increasing milepost) under the wheel's truck "
+            "centre, v the true speed; h is made with the measuring wheels' P = nominal (or "
+            "dynamic_load's actual load) + the transfer (runs.<run>.P_*_kN, "
+            "transfer_left_kN; the right rail's is minus it)")
     if "void" in names:
         c["void"] = ("inside a void interval (sensor position), reaction = u*alpha*y for "
                      "y < g, u*(alpha*g + (y - g)) beyond, over the whole beam "
