@@ -450,3 +450,24 @@ def test_curve_load_transfer_moves_the_measuring_wheels_load_in_curves(transfer,
         peaks[run] = dq[np.argmax(np.abs(dq))]
     # the runs go at different speeds: the same curves, another transfer
     assert abs(peaks["main"] - peaks["pass_"]) > 2.0  # kN
+
+
+def test_basins_at_a_load_per_sample():
+    """dynamic_load with a basin effect needs the basin at each sample's own load: the cubic
+    basin interpolates sweeps at Chebyshev loads in log P (against fresh solve_bvp solves:
+    1e-6 allowed, measured 1e-8), the void basin solves each sample at its load (the same as
+    one sample at a time, to round-off)."""
+    from pipeline.synth import deflection as dfl
+
+    u = np.array([18.0, 35.0, 60.0, 140.0])
+    P = np.array([121.0, 203.0, 159.0, 140.0])
+    yw, yr = dfl.cubic_basin(u, P, 3.0, EI, A, D)
+    for i in range(u.size):
+        w, r, _ = dfl.cubic_solve_direct(u[i], P[i], 3.0, EI, A, D, tol=1e-8)
+        assert yw[i] == pytest.approx(w, rel=1e-6) and yr[i] == pytest.approx(r, rel=1e-6)
+    g = np.array([0.8, 1.5, 2.5, 1.0])
+    vw, vr = dfl.void_basin(u, g, 0.2, P, EI, A, D)
+    for i in range(u.size):
+        w1, r1 = dfl.void_basin(u[i:i + 1], g[i:i + 1], 0.2, float(P[i]), EI, A, D)
+        assert vw[i] == pytest.approx(w1[0], rel=1e-9) and vr[i] == pytest.approx(r1[0],
+                                                                                  rel=1e-9)

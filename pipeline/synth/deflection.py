@@ -177,7 +177,7 @@ def cubic_sweep(P_kN: float, y_c_mm: float, EI_Nm2: float, a_m: float, d_m: floa
     return np.exp(lu), yw, yr
 
 
-N_LOAD_NODES = 9  # Chebyshev nodes in log P of the cubic basin at a load per sample
+N_LOAD_NODES = 7  # Chebyshev nodes in log P of the cubic basin at a load per sample (1e-8)
 LOAD_PAD = 1.02  # the load nodes reach this factor beyond the samples' range
 
 
