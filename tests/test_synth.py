@@ -188,6 +188,10 @@ def test_gzip_option_same_content(cases, out):
     assert sv.files["deflection"].name == "deflection.csv.gz"
     with gzip.open(sv.files["deflection"], "rb") as fh:
         assert fh.read() == (root / "deflection.csv").read_bytes()
+    # the gzip header carries no clock: the same seed, the same bytes
+    again = synth_survey(out / "gz2", km=KM, seed=SEED, gzip=True, validation=False)
+    for f in gz.rglob("*.csv.gz"):
+        assert f.read_bytes() == (again / f.relative_to(gz)).read_bytes(), f
 
 
 # ------------------------------------------------------------------ time, odometer, tags

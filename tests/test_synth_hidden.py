@@ -544,8 +544,8 @@ def cubic_wedge(out) -> Survey:
 def test_cubic_foundation_with_friction_wedges(cubic_wedge, cubic, clean, setup, pipe_clean):
     """A basin effect with simulation laws: the rides carry the cubic contact law and the
     wedges at once, h is the cubic survey's. The pipeline with both effects predicts the
-    validation loads to the floor; with either alone it cannot (measured: both = floor
-    0.48 kN, cubic only 14 kN, wedges only 3 kN)."""
+    validation loads to the floor; with either alone it cannot (measured: both 0.478 kN =
+    the floor, cubic only 14.6, wedges only 1.58)."""
     tr = cubic_wedge.truth
     fl = tr["hidden_effect"]["force_laws"]
     assert fl["contact"] == "cubic" and fl["y_c_mm"] == Y_C and fl["mu_w"] == MU_W
@@ -556,7 +556,7 @@ def test_cubic_foundation_with_friction_wedges(cubic_wedge, cubic, clean, setup,
         cubic_wedge, setup, f"friction_wedge:mu_w={MU_W},c_s=0",
         make_effects([f"cubic_foundation:y_c_mm={Y_C}"])[0]), pipe_clean)
     assert fit["both"] < 1.05 * fit["floor"]
-    assert min(fit["contact only"], fit["wedges only"]) > 3 * fit["both"]
+    assert fit["contact only"] > 10 * fit["both"] and fit["wedges only"] > 2.5 * fit["both"]
 
 
 @pytest.fixture(scope="module")
@@ -569,7 +569,8 @@ def void_wedge(out) -> Survey:
 def test_void_with_friction_wedges(void_wedge, void, clean, setup, pipe_clean):
     """void + friction_wedge: the same intervals as the void survey (its draws), its h, and
     the validation run turned on for the wedges (no other place to show); the pipeline needs
-    both to predict the loads (measured: both = floor, void only 14 kN, wedges only 0.6)."""
+    both to predict the loads (measured: both 0.478 kN = the floor, void only 14.2, wedges
+    only 0.94)."""
     tr = void_wedge.truth
     assert tr["hidden_effect"]["validation_forced"] is True and tr["validation_run_id"]
     assert tr["hidden_effect"]["params"]["intervals"] == \
@@ -583,7 +584,7 @@ def test_void_with_friction_wedges(void_wedge, void, clean, setup, pipe_clean):
     fit = check_pair(void_wedge, clean, pipeline_pair(
         void_wedge, setup, f"friction_wedge:mu_w={MU_W},c_s=0", effect), pipe_clean)
     assert fit["both"] < 1.05 * fit["floor"]
-    assert fit["contact only"] > 3 * fit["both"] and fit["wedges only"] > 1.1 * fit["both"]
+    assert fit["contact only"] > 10 * fit["both"] and fit["wedges only"] > 1.5 * fit["both"]
 
 
 # ------------------------------------------------------------------ wheel_flat (outside)

@@ -25,7 +25,9 @@ class CsvWriter:
     def __init__(self, folder: Path, stem: str, decimals: dict[str, int], gz: bool = False):
         self.path = folder / (f"{stem}.csv.gz" if gz else f"{stem}.csv")
         self.decimals = decimals
-        self._fh: IO[bytes] = (gzip.open(self.path, "wb", compresslevel=4) if gz
+        # mtime 0: the gzip header would otherwise carry the clock, and a seed would not give
+        # the same bytes twice
+        self._fh: IO[bytes] = (gzip.GzipFile(self.path, "wb", compresslevel=4, mtime=0) if gz
                                else open(self.path, "wb"))
         self._header = True
         self.rows = 0
