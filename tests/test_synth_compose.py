@@ -471,3 +471,20 @@ def test_basins_at_a_load_per_sample():
         w1, r1 = dfl.void_basin(u[i:i + 1], g[i:i + 1], 0.2, float(P[i]), EI, A, D)
         assert vw[i] == pytest.approx(w1[0], rel=1e-9) and vr[i] == pytest.approx(r1[0],
                                                                                   rel=1e-9)
+
+
+def test_the_generator_imports_nothing_it_tests():
+    """The truth is made by the direct route only: importing the whole generator (a fresh
+    interpreter) loads neither the pipeline's inversion tables, nor its fast integrator, its
+    wheel laws, its effects, the chain nor the lab."""
+    import subprocess
+    import sys
+
+    code = ("import sys, pipeline.synth, pipeline.synth.generate, pipeline.synth.loads, "
+            "pipeline.synth.curving, pipeline.synth.noise, pipeline.synth.score; "
+            "print([m for m in sys.modules if m.startswith(('pipeline.stiffness', "
+            "'pipeline.vehicle.integrate', 'pipeline.vehicle.laws', 'pipeline.effects', "
+            "'pipeline.chain', 'pipeline.lab'))])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
