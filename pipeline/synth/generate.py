@@ -195,12 +195,14 @@ def synth_survey(out_dir: str | Path, *, km: float = 20.0, seed: int = 0,
     state a noise other than the one its data have), ``direction`` of the deflection run (mileposts
     increasing or decreasing along travel), ``pass_direction`` of the extra pass (default
     the same), ``pass_wheel_kN`` its load. ``progress(stage, fraction)`` is called as the
-    work goes on (stages ``fields``, ``deflection_loads`` and ``pass_loads`` (dynamic_load),
-    ``deflection``, ``pass``, ``validation``, ``geometry``, ``truth``, ``done``; fraction
-    0-1 within a stage). ``overwrite`` replaces an existing survey folder of that id.
+    work goes on (stages ``fields``, ``deflection_loads`` and ``pass_loads`` (when the runs
+    are ridden: dynamic_load, load channels), ``deflection``, ``pass``, ``validation``,
+    ``geometry``, ``truth``, ``done``; fraction 0-1 within a stage). ``overwrite`` replaces
+    an existing survey folder of that id.
     ``validation`` writes an instrumented-car run (validation/<id>-V1/, the reference ride,
     about 4 s of CPU per km: asked for, not default; turned on for ``track_damping`` and
-    ``friction_wedge``, which act on the rides only, unless ``load_channels`` carries them).
+    ``friction_wedge``, which act on the rides only, unless ``load_channels`` carries them,
+    and for ``wheel_flat``, a defect of the validation car).
     ``load_channels`` adds ``load_left_kN`` / ``load_right_kN`` to every deflection.csv (the
     measuring wheel's actual load from the run's ride over the truth, plus noise; h is made
     with it only under ``dynamic_load``). Every ride over the truth (validation run, dynamic_load's
