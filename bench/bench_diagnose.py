@@ -85,6 +85,7 @@ def run_case(out: Path, hidden: str | None, params: dict, seed: int, km: float,
     if not again:
         root = synth_survey(out / "in", km=km, seed=seed, hidden=hidden,
                             hidden_params=params or None, validation=True,
+                            survey_id=root.name,  # the bench's names say what is hidden
                             load_channels=hidden in LOAD_CHANNELS, overwrite=True)
         truth = json.loads((out / "in" / f"{root.name}.truth.json").read_text())
         if hidden == "void":
@@ -228,7 +229,7 @@ def fake_void_case(out: Path, seed: int, km: float) -> dict:
         src = out / "in" / name  # the matrix's clean survey, made again only if missing
         if not src.exists():
             src = synth_survey(out / "in", km=km, seed=seed, validation=True,
-                               load_channels=True)
+                               load_channels=True, survey_id=name)
         shutil.rmtree(root, ignore_errors=True)
         shutil.rmtree(work, ignore_errors=True)
         shutil.copytree(src, root)
