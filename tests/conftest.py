@@ -1,4 +1,4 @@
-"""Shared fixtures. Prefect gets its own home and no telemetry (shared/notes/stack.md)."""
+"""Shared fixtures. Prefect gets its own home and no telemetry (README "Running offline")."""
 
 from __future__ import annotations
 
@@ -18,16 +18,17 @@ import json  # noqa: E402
 import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-EXAMPLES = REPO.parent / "shared" / "examples"
+EXAMPLES = REPO / "tests" / "fixtures" / "outside"  # tests/fixtures/outside/README.md
 EXAMPLE_ID = "HO-A6687EE305"
 
 
 @pytest.fixture(scope="session")
 def example_dir() -> Path:
-    """The outside generator's survey (a fixture the project did not write)."""
+    """The outside generator's survey (a fixture the project did not write), carried in the
+    repository so that every test runs on every clone."""
     path = EXAMPLES / EXAMPLE_ID
-    if not path.is_dir():
-        pytest.skip(f"{path} not present")
+    if not (path / "survey.toml").is_file():
+        pytest.fail(f"{path}: the outside fixture is missing from this checkout")
     return path
 
 

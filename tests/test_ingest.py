@@ -406,7 +406,8 @@ def test_external_example_ingests_without_rejects(example_dir, tmp_path):
         stem = path.name.split(".")[0]
         res = ingest_csv(path, tables[stem], tmp_path / f"v{i}.parquet",
                          tmp_path / f"r{i}.parquet", display_name=rel)
-        n_lines = path.read_bytes().count(b"\n") - 1
+        raw = path.read_bytes()
+        n_lines = (gzip.decompress(raw) if path.suffix == ".gz" else raw).count(b"\n") - 1
         assert (res.n_rows_in, res.n_rejected, res.n_valid) == (n_lines, 0, n_lines), rel
         assert res.warnings == ()
         want = pl.read_csv(path)
