@@ -14,6 +14,7 @@ import warnings
 from pathlib import Path
 
 from pipeline.errors import TrackstiffError
+from trackstiff import checks
 
 EXIT_USER_ERROR = 2
 EXIT_FAILED = 1
@@ -22,14 +23,15 @@ SAMPLES = REPO_ROOT / "data_samples"
 
 
 def _warehouse_arg(p: argparse.ArgumentParser) -> None:
-    from pipeline.warehouse import default_warehouse
-
-    p.add_argument("--warehouse", type=Path, default=default_warehouse(),
-                   help="warehouse folder (default $TRACKSTIFF_WAREHOUSE or ./warehouse)")
+    p.add_argument("--warehouse", type=Path, default=checks.default_warehouse(),
+                   help="warehouse folder (default $TRACKSTIFF_WAREHOUSE, else ./warehouse)")
 
 
 def _effects(value: str | None) -> list[str]:
-    return [e.strip() for e in value.split(",") if e.strip()] if value else []
+    """``--effects`` as one spec per effect (``name:k=v,k=v`` keeps its commas)."""
+    from pipeline.effects import split_specs
+
+    return split_specs(value)
 
 
 def _modules(values: list[str] | None) -> list[str]:
@@ -40,10 +42,12 @@ def _modules(values: list[str] | None) -> list[str]:
 
 def _check_options(inversion: str, effects: list[str], modules: list[str]) -> None:
     """Unknown effects, bad parameters and broken effect modules stop here, in one line,
-    before Prefect starts."""
-    from pipeline.chain import ChainOptions
+    before Prefect, polars or the chain are imported (``trackstiff.checks``)."""
+    from pipeline.effects import make_effects
 
-    ChainOptions(inversion, tuple(effects), effect_modules=tuple(modules))
+    if inversion not in ("winkler", "cubic"):
+        raise TrackstiffError(f"--inversion {inversion!r}: choose winkler or cubic")
+    make_effects(effects, tuple(modules))
 
 
 def _say(msg: str) -> None:
@@ -51,12 +55,14 @@ def _say(msg: str) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from flows.survey import process_survey
+    checks.survey_folder(args.survey_dir)
+    effects, modules = _effects(args.effects), _modules(args.effects_module)
+    _check_options(args.inversion, effects, modules)
     from pipeline.survey import open_survey
 
     open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
-    effects, modules = _effects(args.effects), _modules(args.effects_module)
-    _check_options(args.inversion, effects, modules)
+    from flows.survey import process_survey
+
     state = process_survey(str(args.survey_dir), str(args.warehouse), args.inversion, effects,
                            force=args.force, effect_modules=modules, return_state=True)
     if state.is_failed():
@@ -97,10 +103,15 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
-    return _process_inbox(args.inbox, args.warehouse, args.inversion, _effects(args.effects))
+    checks.folder(args.inbox, "inbox folder")
+    effects = _effects(args.effects)
+    _check_options(args.inversion, effects, [])
+    return _process_inbox(args.inbox, args.warehouse, args.inversion, effects)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    checks.folder(args.inbox, "inbox folder")
+    _check_options(args.inversion, _effects(args.effects), [])
     from flows.serve import serve_inbox
 
     serve_inbox(args.inbox, args.warehouse, args.cron, args.timezone, args.name,
@@ -155,12 +166,20 @@ def _demo_report(warehouse: Path, con) -> Path | None:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
+    hidden, params = checks.hidden(args.hidden)
+    checks.in_range("--km", args.km, 1.0)
+    if not args.noise_mm > 0:
+        raise TrackstiffError(f"--noise-mm {args.noise_mm:g}: must be positive")
+    if args.out_dir.exists() and not args.out_dir.is_dir():
+        raise TrackstiffError(f"{args.out_dir}: not a folder")
+    from pipeline.synth.hidden import blind_survey_id
+
+    survey_id = args.survey_id or blind_survey_id(args.seed, args.km, hidden, params)
     from tqdm import tqdm
 
-    from pipeline.synth import parse_hidden, synth_survey
+    from pipeline.synth import synth_survey
 
     try:
-        hidden, params = parse_hidden(args.hidden) if args.hidden else (None, None)
         with tqdm(total=100, desc="synth", unit="%", disable=args.quiet) as bar:
             def progress(stage: str, fraction: float) -> None:
                 bar.n = int(round(100 * fraction))
@@ -169,7 +188,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
             folder = synth_survey(args.out_dir, km=args.km, seed=args.seed, hidden=hidden,
                                   hidden_params=params, noise_mm=args.noise_mm,
-                                  survey_id=args.survey_id, misread_tag=args.misread_tag,
+                                  survey_id=survey_id, misread_tag=args.misread_tag,
                                   gzip=args.gzip, progress=progress, overwrite=args.overwrite,
                                   validation=args.validation,
                                   load_channels=args.load_channels)
@@ -196,6 +215,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     against every measurement: RMSE per channel, the worst 100 m stretches, the history."""
     import json
 
+    checks.published(args.warehouse, args.survey_id)
+    if args.effects is not None:
+        _check_options(args.inversion or "winkler", _effects(args.effects),
+                       _modules(args.effects_module))
     from flows.survey import process_survey
 
     entry = _published(args.warehouse, args.survey_id)
@@ -241,17 +264,14 @@ def _print_compare(cmp: dict, effects: list[str]) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    checks.in_range("--dpi", args.dpi, 30, 600)
+    checks.in_range("--worst", args.worst, 0)
+    out = checks.output_file(args.output or Path(f"report-{args.survey_id}.html"))
+    checks.published(args.warehouse, args.survey_id)
     from tqdm import tqdm
 
     from pipeline.report import STEPS, ReportOptions, build_report, write_report
 
-    if not 30 <= args.dpi <= 600:
-        raise TrackstiffError(f"--dpi {args.dpi}: choose 30 to 600")
-    if args.worst < 0:
-        raise TrackstiffError(f"--worst {args.worst}: must be 0 or more")
-    out = args.output or Path(f"report-{args.survey_id}.html")
-    if not out.parent.is_dir():  # before the work, not after it
-        raise TrackstiffError(f"{out}: folder {out.parent} does not exist")
     options = ReportOptions(n_worst=args.worst, seed_figures=not args.no_seed_figures,
                             dpi=args.dpi)
     with tqdm(total=len(STEPS), desc="report", unit="section", disable=args.quiet) as bar:
@@ -262,6 +282,18 @@ def cmd_report(args: argparse.Namespace) -> int:
         text = build_report(args.warehouse, args.survey_id, options=options, progress=progress)
     path = write_report(text, out)
     _say(f"wrote {path} ({len(text) / 1e6:.1f} MB, self-contained: open it in any browser)")
+    return 0
+
+
+def cmd_explore(args: argparse.Namespace) -> int:
+    out = checks.output_file(args.output or Path(f"explore-{args.survey_id}.html"))
+    checks.published(args.warehouse, args.survey_id)
+    from pipeline.explore import build_explorer, write_explorer
+
+    text = build_explorer(args.warehouse, args.survey_id,
+                          progress=None if args.quiet else (lambda m: print(m, file=sys.stderr)))
+    path = write_explorer(text, out)
+    _say(f"wrote {path} ({len(text) / 1e6:.1f} MB, offline: open it in any browser)")
     return 0
 
 
@@ -308,6 +340,8 @@ def _diagnose_table(summary: dict) -> str:
 def cmd_diagnose(args: argparse.Namespace) -> int:
     import json
 
+    tried = checks.candidates(args.candidates)
+    checks.published(args.warehouse, args.survey_id)
     from pipeline.chain import ChainOptions, assemble_step, diagnose_step
     from pipeline.warehouse import publish
 
@@ -319,15 +353,6 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
                               "`trackstiff run --force`")
     options = ChainOptions(**json.loads((work / "compare.json").read_text())["options"])
     quiet = args.json or args.quiet
-    tried = None
-    if args.candidates:
-        from pipeline.effects import available
-
-        tried = tuple(_effects(args.candidates))
-        unknown = [c for c in tried if c not in available()]
-        if unknown:
-            raise TrackstiffError(f"--candidates: unknown effect {unknown[0]!r} (available: "
-                                  f"{', '.join(available())})")
     summary = diagnose_step(entry["source_dir"], work, options, seed=args.seed,
                             candidates=tried,
                             progress=None if quiet else (lambda m: print(m, file=sys.stderr)))
@@ -361,72 +386,112 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="trackstiff", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+EFFECTS_HELP = ("effects to switch on, comma-separated: NAME or NAME:key=value,... (e.g. "
+                "rail_profile,cubic_foundation:y_c_mm=4); listed below; default none")
+MODULE_HELP = "a .py file or dotted module defining your own effects (repeatable)"
+INVERSION_HELP = "foundation model of the inversion: winkler (default) or cubic"
+QUIET_HELP = "no progress bar"
 
-    p = sub.add_parser("demo", help="the main job on the bundled sample surveys")
+
+def _run_options(p: argparse.ArgumentParser, *, modules: bool = True) -> None:
+    p.add_argument("--effects", default=None, metavar="SPECS", help=EFFECTS_HELP)
+    p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler",
+                   help=INVERSION_HELP)
+    if modules:
+        p.add_argument("--effects-module", action="append", metavar="MODULE", help=MODULE_HELP)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import pipeline
+
+    parser = checks.Parser(
+        prog="trackstiff", effects_help="effects",
+        description="Track deflection surveys to vertical track stiffness, vehicle simulation "
+                    "and anomaly tables, published as a DuckDB warehouse over Parquet.",
+        epilog="Inputs, physics and outputs: docs/inputs.md, docs/physics.md, "
+               "docs/outputs.md. `trackstiff COMMAND --help` for a command's options.")
+    parser.add_argument("--version", action="version",
+                        version=f"trackstiff {pipeline.__version__}",
+                        help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="the main job on the bundled sample surveys",
+                       description="Process data_samples/ into the warehouse, print what was "
+                                   "found and write the clean sample's report.")
     _warehouse_arg(p)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("run", help="ingest, align, invert and publish one survey")
-    p.add_argument("survey_dir", type=Path)
+    p = sub.add_parser("run", help="ingest, align, invert, simulate, flag and publish one survey",
+                       effects_help="effects")
+    p.add_argument("survey_dir", type=Path, metavar="SURVEY_DIR",
+                   help="survey folder (docs/inputs.md)")
     _warehouse_arg(p)
-    p.add_argument("--effects", default=None, help="comma-separated effect names")
-    p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler")
-    p.add_argument("--force", action="store_true", help="re-run even if unchanged")
-    p.add_argument("--effects-module", action="append", metavar="MODULE",
-                   help="a .py file or dotted module defining your own effects (repeatable)")
+    _run_options(p)
+    p.add_argument("--force", action="store_true",
+                   help="re-run even if the survey, options and code are unchanged")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("nightly", help="every new or changed survey folder of INBOX")
-    p.add_argument("inbox", type=Path)
+    p = sub.add_parser("nightly", help="every new or changed survey folder of INBOX",
+                       effects_help="effects")
+    p.add_argument("inbox", type=Path, metavar="INBOX", help="folder of survey folders")
     _warehouse_arg(p)
-    p.add_argument("--effects", default=None)
-    p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler")
+    _run_options(p, modules=False)
     p.set_defaults(func=cmd_nightly)
 
     p = sub.add_parser("serve", help="nightly over INBOX on a cron schedule (needs a Prefect "
-                                     "server: prefect server start, PREFECT_API_URL)")
-    p.add_argument("inbox", type=Path)
+                                     "server: prefect server start, PREFECT_API_URL)",
+                       effects_help="effects")
+    p.add_argument("inbox", type=Path, metavar="INBOX", help="folder of survey folders")
     _warehouse_arg(p)
     p.add_argument("--cron", default="0 2 * * *", help="cron schedule (default 0 2 * * *)")
     p.add_argument("--timezone", default="UTC", help="IANA time zone of --cron (default UTC)")
     p.add_argument("--name", default=None, help="deployment name (default: INBOX's folder name)")
-    p.add_argument("--effects", default=None)
-    p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler")
+    _run_options(p, modules=False)
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("synth", help="write a synthetic survey with its truth")
-    p.add_argument("out_dir", type=Path)
-    p.add_argument("--km", type=float, default=20.0)
-    p.add_argument("--hidden", default=None, help="EFFECT[=k=v,...]")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise-mm", type=float, default=0.15)
-    p.add_argument("--survey-id", default=None)
-    p.add_argument("--misread-tag", action="store_true")
-    p.add_argument("--gzip", action="store_true")
+    p = sub.add_parser("synth", help="write a synthetic survey with its truth",
+                       effects_help="synth",
+                       description="Write OUT_DIR/ID/ (a survey folder, docs/inputs.md) and "
+                                   "OUT_DIR/ID.truth.json (docs/synth.md).")
+    p.add_argument("out_dir", type=Path, metavar="OUT_DIR", help="folder to write into")
+    p.add_argument("--km", type=float, default=20.0, help="survey length in km (>= 1; default 20)")
+    p.add_argument("--hidden", default=None, metavar="SPEC",
+                   help="an effect hidden in the data, NAME[:key=value,...] as for --effects "
+                        "(e.g. cubic_foundation:y_c_mm=4); unset parameters are drawn from the "
+                        "seed; default none (a clean survey)")
+    p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same survey "
+                                                       "(default 0)")
+    p.add_argument("--noise-mm", type=float, default=0.15,
+                   help="1-sigma sensor noise of h in mm (> 0; default 0.15)")
+    p.add_argument("--survey-id", default=None,
+                   help="survey id (default SYN-<seed>-<6 hex digits>, which does not name the "
+                        "hidden effect)")
+    p.add_argument("--misread-tag", action="store_true",
+                   help="misread one tag's milepost (alignment must notice)")
+    p.add_argument("--gzip", action="store_true", help="write the .csv files as .csv.gz")
     p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     p.add_argument("--validation", action="store_true",
                    help="add an instrumented-car run (500 Hz wheel loads; ~4 s CPU per km)")
     p.add_argument("--load-channels", action="store_true",
                    help="log the measuring wheels' loads (load_left_kN, load_right_kN)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     _warehouse_arg(p)
     p.set_defaults(func=cmd_synth)
 
-    p = sub.add_parser("compare", help="the model against every measurement of a survey")
-    p.add_argument("survey_id")
+    p = sub.add_parser("compare", help="the model against every measurement of a survey",
+                       effects_help="effects")
+    p.add_argument("survey_id", metavar="SURVEY_ID", help="a published survey")
     _warehouse_arg(p)
-    p.add_argument("--effects", default=None,
-                   help="comma-separated effects (default: those of its last publication)")
-    p.add_argument("--inversion", choices=("winkler", "cubic"), default=None)
-    p.add_argument("--effects-module", action="append", metavar="MODULE",
-                   help="a .py file or dotted module defining your own effects (repeatable)")
+    p.add_argument("--effects", default=None, metavar="SPECS",
+                   help="effects of the model to compare, as for run (default: those of the "
+                        "survey's last publication)")
+    p.add_argument("--inversion", choices=("winkler", "cubic"), default=None,
+                   help="foundation model (default: that of the last publication)")
+    p.add_argument("--effects-module", action="append", metavar="MODULE", help=MODULE_HELP)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("report", help="a self-contained HTML report of one published survey")
-    p.add_argument("survey_id")
+    p.add_argument("survey_id", metavar="SURVEY_ID", help="a published survey")
     _warehouse_arg(p)
     p.add_argument("-o", "--output", type=Path, default=None,
                    help="HTML file to write (default report-SURVEY_ID.html)")
@@ -434,26 +499,38 @@ def build_parser() -> argparse.ArgumentParser:
                    help="anomalies that get a wheel-load figure (default 3)")
     p.add_argument("--no-seed-figures", action="store_true",
                    help="skip the seed paper's figures (they ride the hopper: a few seconds)")
-    p.add_argument("--dpi", type=int, default=110, help="figure resolution (default 110)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--dpi", type=int, default=110, help="figure resolution (30-600; default 110)")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=cmd_report)
 
+    p = sub.add_parser("explore", help="an interactive, offline HTML explorer of one published "
+                                       "survey (zoom and pan by milepost)")
+    p.add_argument("survey_id", metavar="SURVEY_ID", help="a published survey")
+    _warehouse_arg(p)
+    p.add_argument("-o", "--output", type=Path, default=None,
+                   help="HTML file to write (default explore-SURVEY_ID.html)")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    p.set_defaults(func=cmd_explore)
+
     p = sub.add_parser("diagnose", help="rank the catalogue effects the survey's model lacks "
-                                        "by held-out error reduction")
-    p.add_argument("survey_id")
+                                        "by held-out error reduction", effects_help="effects")
+    p.add_argument("survey_id", metavar="SURVEY_ID", help="a published survey")
     _warehouse_arg(p)
     p.add_argument("--json", action="store_true", help="print the diagnosis rows as JSON")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
-    p.add_argument("--candidates", default=None,
-                   help="comma-separated effects to try (default: every one the model lacks)")
+    p.add_argument("--candidates", default=None, metavar="NAMES",
+                   help="comma-separated effect names to try (default: every one the model "
+                        "lacks)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser("sql", help="ad hoc read-only SQL on the warehouse")
-    p.add_argument("query")
+    p.add_argument("query", metavar="QUERY", help="one SQL statement (DuckDB dialect)")
     _warehouse_arg(p)
-    p.add_argument("--format", choices=("table", "csv", "json"), default="table")
-    p.add_argument("--max-rows", type=int, default=40)
+    p.add_argument("--format", choices=("table", "csv", "json"), default="table",
+                   help="output format (default table)")
+    p.add_argument("--max-rows", type=int, default=40,
+                   help="rows shown by --format table (default 40; csv and json print all)")
     p.set_defaults(func=cmd_sql)
     return parser
 

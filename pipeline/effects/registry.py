@@ -182,6 +182,31 @@ def parse_spec(spec: str) -> tuple[str, dict[str, float]]:
     return name, params
 
 
+def split_specs(text: str | None) -> list[str]:
+    """A comma-separated list of effect specs as typed on the command line -> one spec each.
+
+    ``"rail_profile,friction_wedge:mu_w=0.1,c_s=1e4"`` -> ``["rail_profile",
+    "friction_wedge:mu_w=0.1,c_s=1e4"]``: an item ``key=value`` (one ``=``, no ``:``) is a
+    further parameter of the effect before it, so the specs the diagnosis prints can be pasted
+    as they are. ``name=k=v`` (the older form) starts an effect, as ``name`` and
+    ``name:k=v`` do."""
+    out: list[str] = []
+    for item in (s.strip() for s in (text or "").split(",")):
+        if not item:
+            continue
+        if out and ":" not in item and item.count("=") == 1 and (
+                ":" in out[-1] or out[-1].count("=") >= 2):
+            out[-1] += "," + item  # k=v continues the previous effect's parameters
+        elif out and ":" not in item and item.count("=") == 1:
+            raise TrackstiffError(f"effect parameter {item!r} follows {out[-1]!r}, which "
+                                  f"takes none so far: write {out[-1]}:{item}")
+        elif not out and ":" not in item and item.count("=") == 1:
+            raise TrackstiffError(f"effect {item!r}: expected name or name:key=value,...")
+        else:
+            out.append(item)
+    return out
+
+
 def make_effects(specs: list[str] | tuple[str, ...], modules: tuple[str, ...] = ()) -> list[Effect]:
     """Effects from specs such as ``["rail_profile", "cubic_foundation:y_c_mm=4"]``."""
     for module in modules:

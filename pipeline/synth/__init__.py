@@ -4,10 +4,23 @@ The truth is computed by the direct route only (closed forms, scipy BVP and
 finite-difference solves, the vehicle model integrated by scipy's DOP853); this package never
 imports ``pipeline.stiffness`` (the fitted inversion tables it is used to test) nor
 ``pipeline.vehicle.integrate`` (the fast vehicle integrator). See docs/synth.md.
+
+The names below load their modules on first use, so that ``pipeline.synth.hidden`` (what the
+command line checks ``--hidden`` with) is imported without scipy and the generator.
 """
 
-from pipeline.synth.generate import synth_survey
-from pipeline.synth.hidden import HIDDEN_EFFECTS, parse_hidden
-from pipeline.synth.loads import wheel_load_history
+from __future__ import annotations
 
-__all__ = ["HIDDEN_EFFECTS", "parse_hidden", "synth_survey", "wheel_load_history"]
+import importlib
+from typing import Any
+
+_WHERE = {"HIDDEN_EFFECTS": "hidden", "parse_hidden": "hidden", "blind_survey_id": "hidden",
+          "synth_survey": "generate", "wheel_load_history": "loads"}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'pipeline.synth' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"pipeline.synth.{_WHERE[name]}"), name)

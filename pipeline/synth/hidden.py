@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections.abc import Callable
 
@@ -62,28 +64,53 @@ PARAMS: dict[str, dict[str, tuple]] = {
 }
 
 
+# The effects catalogue's parameter names (``trackstiff run --effects``) -> the generator's, so
+# one spec works in both places: ``cubic_foundation:y_c_mm=4`` is ``y_c = 4`` here.
+CATALOGUE_NAMES: dict[str, dict[str, str]] = {
+    "cubic_foundation": {"y_c_mm": "y_c"},
+    "void": {"g_mm": "g"},
+}
+
+
 def parse_hidden(spec: str) -> tuple[str, dict]:
-    """``"EFFECT"`` or ``"EFFECT=k=v,k=v"`` -> ``(effect, {k: float})``.
+    """``"EFFECT"``, ``"EFFECT:k=v,k=v"`` (the ``--effects`` syntax) or ``"EFFECT=k=v,k=v"``
+    -> ``(effect, {k: float})``, parameter names as in ``PARAMS`` (the catalogue's names of
+    ``CATALOGUE_NAMES`` are accepted for them).
 
     >>> parse_hidden("void=g=1.5,alpha=0.3")
     ('void', {'g': 1.5, 'alpha': 0.3})
+    >>> parse_hidden("cubic_foundation:y_c_mm=4")
+    ('cubic_foundation', {'y_c': 4.0})
     """
-    name, _, rest = spec.strip().partition("=")
-    name = name.strip()
+    text = spec.strip()
+    cut = min((i for i in (text.find(":"), text.find("=")) if i >= 0), default=len(text))
+    name, rest = text[:cut].strip(), text[cut + 1:]
     if name not in HIDDEN_EFFECTS:
         raise ValueError(f"unknown hidden effect {name!r} (one of {', '.join(HIDDEN_EFFECTS)})")
     params: dict = {}
+    alias = CATALOGUE_NAMES.get(name, {})
     for item in filter(None, (p.strip() for p in rest.split(","))):
         key, eq, value = item.partition("=")
         if not eq:
             raise ValueError(f"hidden effect parameter {item!r} is not key=value")
+        key = alias.get(key.strip(), key.strip())
         try:
-            params[key.strip()] = float(value)
+            params[key] = float(value)
         except ValueError:
-            raise ValueError(f"hidden effect parameter {key.strip()}={value!r} is not a number"
+            raise ValueError(f"hidden effect parameter {key}={value!r} is not a number"
                              ) from None
     check_params(name, params)
     return name, params
+
+
+def blind_survey_id(seed: int, km: float, hidden: str | None, params: dict | None) -> str:
+    """``SYN-<seed>-<6 hex digits>``: the command line's default survey id. The digits are a
+    hash of the case (seed, length, hidden effect and given parameters), so two cases never
+    share a folder and a re-run names the same one, but the id does not say which effect is
+    hidden (the truth file does): a diagnosis can be tried blind. Not a secret: anyone with
+    the code can recompute it."""
+    blob = json.dumps([int(seed), float(km), hidden, sorted((params or {}).items())])
+    return f"SYN-{int(seed)}-{hashlib.sha256(blob.encode()).hexdigest()[:6]}"
 
 
 def check_params(name: str, params: dict) -> None:
@@ -91,7 +118,8 @@ def check_params(name: str, params: dict) -> None:
     spec = PARAMS[name]
     for key, value in params.items():
         if key not in spec:
-            allowed = ", ".join(spec) or "none"
+            also = {v: k for k, v in CATALOGUE_NAMES.get(name, {}).items()}
+            allowed = ", ".join(f"{k} (or {also[k]})" if k in also else k for k in spec) or "none"
             raise ValueError(f"{name} has no parameter {key!r} (allowed: {allowed})")
         unit, lo, hi, _ = spec[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
