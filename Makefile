@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint bench clean samples
+.PHONY: demo test lint bench clean samples browser
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,9 +15,23 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)  ## set up, then the main job on the bundled samples into ./warehouse
 	$(VENV)/bin/trackstiff demo
 
-test: $(STAMP)  ## set up, then the test suite (no network)
+test: $(STAMP) browser  ## set up, then the test suite (no network)
 	$(PY) -m pytest -q
 	$(VENV)/bin/ruff check .
+
+# The explorer's test opens its page in Debian's chromium (driven by Playwright, from the dev
+# extra). Installed here when missing: as root (CI) with apt-get, else the user is told how.
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 \
+	  || [ -n "$$TRACKSTIFF_CHROMIUM" ] || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian's chromium for the explorer's browser test"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
+	      >/dev/null; \
+	  else \
+	    echo "the explorer's test needs chromium: sudo apt-get install chromium" \
+	      "(or set TRACKSTIFF_CHROMIUM to a Chromium or Chrome binary)"; exit 1; \
+	  fi; }
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
