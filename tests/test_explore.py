@@ -158,6 +158,24 @@ def test_intervals_floors_and_notes_are_read(published):
     assert data.w0_m == 1.0
 
 
+def test_lanes_merge_near_intervals_when_zoomed_out():
+    rows = [{"lane": "anomalies L", "start": 1.0, "end": 1.001, "label": "soft_track (high): x",
+             "colour": xd.SEVERITY_COLOUR["high"]},
+            {"lane": "anomalies L", "start": 1.003, "end": 1.004, "label": "soft_track (low): y",
+             "colour": xd.SEVERITY_COLOUR["low"]},
+            {"lane": "features", "start": 2.0, "end": 2.0, "label": "switch S1",
+             "colour": "#1f77b4"}]
+    fine, coarse = xd.lane_levels(rows, [0.0001, 0.01])
+    assert len(fine["start"]) == 3 and fine["label"][1] == "soft_track (high): x"
+    switch = fine["label"].index("switch S1")
+    assert fine["end"][switch] - fine["start"][switch] == pytest.approx(0.0001)  # one bin wide
+    merged = coarse["lane"].index("anomalies L")
+    assert len(coarse["start"]) == 2
+    assert coarse["colour"][merged] == xd.SEVERITY_COLOUR["high"]  # the worst member's
+    assert coarse["label"][merged].startswith("2 intervals")
+    assert coarse["length_m"][merged] == pytest.approx(0.004 * M_PER_MI)
+
+
 def test_diagnosis_without_intervals_or_with_odd_ones_is_tolerated():
     assert xd.diagnosis_intervals(None, []) == []
     odd = {"unexplained": [{"milepost_start": "x"}, [1.0]], "unexplained_structure": {
@@ -184,5 +202,5 @@ def test_pyramid_reductions_and_quantisation_on_closed_forms():
     assert codes[0][2] == xd.NAN_CODE
     # a 1000 km survey's 32 arrays keep the page under the budget: 10 m finest bins
     assert xd.finest_bin_m(1e6, 32) == 10.0 and xd.finest_bin_m(20e3, 32) == 1.0
-    assert xd.n_levels(100_000) == 4 and xd.n_levels(2400) == 1
+    assert xd.n_levels(100_000) == 5 and xd.n_levels(xd.MAX_BINS) == 1
     assert M_PER_MI == pytest.approx(1609.344)

@@ -20,11 +20,12 @@ from pipeline.errors import TrackstiffError
 
 def build_explorer(warehouse: str | Path, survey_id: str, *,
                    progress: Callable[[str], None] | None = None,
-                   budget_bytes: int | None = None) -> str:
+                   budget_bytes: int | None = None, max_bins: int | None = None) -> str:
     """The explorer page (HTML text) of a published ``survey_id``. An unpublished survey
     raises TrackstiffError (one line naming it); ``budget_bytes`` caps the inline data (int16,
     before base64; default ``data.DATA_BUDGET_BYTES``): a longer survey gets coarser finest
-    bins, not a bigger file."""
+    bins, not a bigger file. ``max_bins``: bins drawn per view at most (default
+    ``data.MAX_BINS``; the bench's naive page draws every finest bin)."""
     from pipeline.explore import data as xd
     from pipeline.explore.page import render
     from pipeline.warehouse import connect_readonly
@@ -40,7 +41,8 @@ def build_explorer(warehouse: str | Path, survey_id: str, *,
                        budget_bytes=budget_bytes or xd.DATA_BUDGET_BYTES)
     finally:
         con.close()
-    return render(data, title=f"trackstiff explorer: {survey_id}")
+    return render(data, title=f"trackstiff explorer: {survey_id}",
+                  max_bins=max_bins or xd.MAX_BINS)
 
 
 def write_explorer(text: str, path: str | Path) -> Path:

@@ -30,7 +30,7 @@ from pipeline.survey import M_PER_MI
 
 NAN_CODE = -32768
 FACTOR = 4  # bins per bin of the next coarser level
-MAX_BINS = 2400  # per view: two bins a pixel on a 1200 px wide panel
+MAX_BINS = 1200  # per view: a bin a pixel on a 1200 px wide panel (min/max: no spike lost)
 DATA_BUDGET_BYTES = 16_000_000  # int16 pyramid before base64; sets the finest bin on long surveys
 MIN_BIN_M = 1.0  # the residuals are about 1 m apart: finer bins would be empty
 RAILS = ("L", "R")
@@ -270,7 +270,7 @@ def read(con: duckdb.DuckDBPyConnection, warehouse: Path, survey_id: str, *,
                            "and unit = 'mm'", sid)[0]
     sim = _one(con, "select max(model_run_id) from model_runs where survey_id = $1 "
                     "and kind = 'simulation'", sid)[0]
-    n_arrays = 6 + (14 if res_source else 0) + (12 if sim else 0)
+    n_arrays = 6 + (10 if res_source else 0) + (8 if sim else 0)
     w0 = finest_bin_m((hi - lo) * M_PER_MI, n_arrays, budget_bytes)
     w_mi = w0 / M_PER_MI
     n0 = int(math.floor((hi - lo) / w_mi)) + 1
@@ -293,13 +293,12 @@ def read(con: duckdb.DuckDBPyConnection, warehouse: Path, survey_id: str, *,
         say(f"explore: residuals of {res_source}")
         where = "from residuals where survey_id = $1 and source = $2 and unit = 'mm'"
         p = [survey_id, res_source]
-        meas = _grid_bins(con, where, p, lo, w_mi, n0, "measured", "rail", ("min", "max", "mean"))
+        meas = _grid_bins(con, where, p, lo, w_mi, n0, "measured", "rail", ("mean",))
         pred = _grid_bins(con, where, p, lo, w_mi, n0, "predicted", "rail", ("mean",))
         resid = _grid_bins(con, where, p, lo, w_mi, n0, "residual", "rail", ("min", "max", "rms"))
         for rail in RAILS:
-            if rail in meas:
-                for s in ("min", "max", "mean"):
-                    add("h", f"h_{rail}_{s}", meas[rail], s)
+            if rail in meas:  # the residual's band shows the spread; h its level
+                add("h", f"h_{rail}_mean", meas[rail], "mean")
                 add("h", f"p_{rail}_mean", pred[rail], "mean")
                 for s in ("min", "max", "rms"):
                     add("res", f"r_{rail}_{s}", resid[rail], s)
@@ -314,8 +313,8 @@ def read(con: duckdb.DuckDBPyConnection, warehouse: Path, survey_id: str, *,
                        "wheel || ':' || stiffness_case", ("min", "max", "mean"))
         for wheel in WHEELS:
             for case in CASES:
-                if f"{wheel}:{case}" in q:
-                    for s in ("min", "max", "mean"):
+                if f"{wheel}:{case}" in q:  # the constant case: its mean, beneath the band
+                    for s in ("min", "max", "mean") if case == "measured" else ("mean",):
                         add("q", f"q_{wheel}_{case}_{s}", q[f"{wheel}:{case}"], s)
     else:
         data.notes.append("No vehicle simulation is published for this survey: no wheel loads.")
@@ -330,6 +329,51 @@ FEATURE_COLOUR = {"switch": "#1f77b4", "road_crossing": "#7f7f7f", "bridge": "#1
                   "curve": "#bcbd22", "other": "#9467bd"}
 LANES = ("features", "anomalies L", "anomalies R", "anomalies both", "diagnosis: located",
          "diagnosis: unexplained")
+
+
+def lane_levels(rows: list[dict], widths_mi: list[float]) -> list[dict[str, list]]:
+    """The lanes' intervals per zoom level: on a level of bin width ``w`` (mi), intervals of
+    one lane less than ``w`` apart are merged into one (coloured as its worst member, labelled
+    with its counts) and none is drawn narrower than ``w``, so a wide view draws a few hundred
+    bars that all show, and the finest level every interval as it is."""
+    rank = {c: i for i, c in enumerate(SEVERITY_COLOUR.values())}  # high first
+    out = []
+    for w in widths_mi:
+        cols: dict[str, list] = {k: [] for k in ("lane", "start", "end", "label", "colour",
+                                                 "length_m")}
+        for lane in LANES:
+            mine = sorted((r for r in rows if r["lane"] == lane), key=lambda r: r["start"])
+            groups: list[list[dict]] = []
+            for r in mine:  # intervals, not samples: a few thousand at most
+                if groups and r["start"] <= max(g["end"] for g in groups[-1]) + w:
+                    groups[-1].append(r)
+                else:
+                    groups.append([r])
+            for g in groups:
+                a, b = min(r["start"] for r in g), max(r["end"] for r in g)
+                if b - a < w:
+                    c = 0.5 * (a + b)
+                    a, b = c - 0.5 * w, c + 0.5 * w
+                worst = min(g, key=lambda r: rank.get(r["colour"], len(rank)))
+                if len(g) == 1:
+                    label = g[0]["label"]
+                else:
+                    kinds: dict[str, int] = {}
+                    for r in g:
+                        key = r["label"].split(":")[0]
+                        kinds[key] = kinds.get(key, 0) + 1
+                    top = sorted(kinds.items(), key=lambda kv: -kv[1])[:4]
+                    label = f"{len(g)} intervals: " + ", ".join(f"{n} {k}" for k, n in top) \
+                        + (", ..." if len(kinds) > 4 else "")
+                cols["lane"].append(lane)
+                cols["start"].append(a)
+                cols["end"].append(b)
+                cols["label"].append(label)
+                cols["colour"].append(worst["colour"])
+                cols["length_m"].append(
+                    (max(r["end"] for r in g) - min(r["start"] for r in g)) * M_PER_MI)
+        out.append(cols)
+    return out
 
 
 def _intervals(con, warehouse: Path, survey_id: str) -> list[dict]:

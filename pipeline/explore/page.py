@@ -26,8 +26,6 @@ from bokeh.models import (
     CustomJS,
     FactorRange,
     HoverTool,
-    Legend,
-    LegendItem,
     Range1d,
     RangeTool,
     Span,
@@ -41,6 +39,7 @@ from pipeline.explore.data import (
     MAX_BINS,
     RAILS,
     ExploreData,
+    lane_levels,
     n_levels,
     pyramid,
     quantise,
@@ -49,6 +48,7 @@ from pipeline.survey import M_PER_MI
 
 WIDTH_PX = 1200
 RAIL_COLOUR = {"L": "#1f77b4", "R": "#9467bd"}
+MEASURED_COLOUR = {"L": "#111111", "R": "#666666"}
 CASE_COLOUR = {"constant": "#2ca02c", "measured": "#d62728"}
 WHEEL_DASH = {"1L": "solid", "1R": "dashed"}
 TOOLS = "xpan,xwheel_zoom,xbox_zoom,reset,save"
@@ -79,13 +79,15 @@ JS = r"""
     const D = meta(), src = Bokeh.documents[0].get_model_by_name("bins");
     const top = D.levels[D.levels.length - 1];
     src._ts = {L: D.levels.length - 1, a: D.x0, b: D.x0 + top.n * top.w};
+    const lanes = Bokeh.documents[0].get_model_by_name("lanes");
+    if (lanes) lanes._L = D.levels.length - 1;
     window.tsUpdate(window.tsRange(), src);
     window.TS_READY_AT = performance.now();
     window.TS_READY = true;
     setTimeout(function () { codes(); window.TS_DECODED = true; }, 0);
   };
-  // The finest level with at most max_bins bins in view, sliced to the view and half a view
-  // either side; panning inside that slice costs nothing.
+  // The finest level with at most max_bins bins in view, sliced to the view and a quarter of a
+  // view either side; panning inside that slice costs no slicing.
   window.tsUpdate = function (xr, src) {
     const t0 = performance.now();
     const D = meta();
@@ -94,10 +96,12 @@ JS = r"""
     for (let i = 0; i < D.levels.length; i++) {
       if (span / D.levels[i].w <= D.max_bins) { L = i; break; }
     }
+    const lanes = Bokeh.documents[0].get_model_by_name("lanes");
+    if (lanes && lanes._L !== L) { lanes.data = D.lanes[L]; lanes._L = L; }
     const lev = D.levels[L], c = src._ts;
     if (!(c && c.L === L && a >= c.a && b <= c.b)) {
-      const i0 = Math.max(0, Math.floor((a - 0.5 * span - D.x0) / lev.w));
-      const i1 = Math.min(lev.n, Math.ceil((b + 0.5 * span - D.x0) / lev.w));
+      const i0 = Math.max(0, Math.floor((a - 0.25 * span - D.x0) / lev.w));
+      const i1 = Math.min(lev.n, Math.ceil((b + 0.25 * span - D.x0) / lev.w));
       const n = Math.max(0, i1 - i0), data = {x: new Float64Array(n)};
       for (let k = 0; k < n; k++) data.x[k] = D.x0 + (i0 + k + 0.5) * lev.w;
       for (const [name, col] of Object.entries(D.cols)) {
@@ -110,6 +114,7 @@ JS = r"""
       }
       src.data = data;
       src._ts = {L: L, a: D.x0 + i0 * lev.w, b: D.x0 + i1 * lev.w};
+      window.TS_SLICE_MS = performance.now() - t0;  // slicing and Bokeh's set_data
     }
     const m = span * D.m_per_mi;
     const len = m >= 2000 ? (m / 1000).toFixed(m >= 20000 ? 0 : 1) + " km" : m.toFixed(0) + " m";
@@ -119,7 +124,11 @@ JS = r"""
       : bin.toFixed(bin < 10 ? 1 : 0) + " m";
     if (el) el.textContent = "mileposts " + a.toFixed(4) + " to " + b.toFixed(4) + " (" + len +
       "), bins of " + binText + ": the band is each bin's min to max, the line its mean";
-    window.TS_VIEW = {start: a, end: b, level: L, bin_m: bin, ms: performance.now() - t0};
+    window.TS_VIEW = {start: a, end: b, level: L, bin_m: bin, n: src.data.x.length};
+  };
+  window.tsToggle = function (names, on) {
+    const doc = Bokeh.documents[0];
+    for (const n of names) { const r = doc.get_model_by_name(n); if (r) r.visible = on; }
   };
   window.tsRange = function () {
     return Bokeh.documents[0].get_model_by_name("main_x");
@@ -148,6 +157,11 @@ p { margin: 0.3em 0; font-size: 0.92em; }
              border-left: 3px solid #cc9; margin: 0.4em 0; min-height: 1.2em; }
 form { margin: 0.3em 0; font-size: 0.9em; }
 .note { color: #666; font-size: 0.88em; }
+#ts-legend { font-size: 0.85em; margin: 0.3em 0 0.5em; display: flex; flex-wrap: wrap;
+             gap: 0.2em 1.6em; }
+#ts-legend label { margin-right: 0.8em; white-space: nowrap; cursor: pointer; }
+#ts-legend .sw { display: inline-block; width: 1.6em; margin: 0 0.3em 0.2em 0.1em;
+                 vertical-align: middle; }
 """
 
 
@@ -161,12 +175,37 @@ def _figure(title: str, x_range: Range1d, height: int, y_label: str, **kw) -> fi
     return p
 
 
-def _legend(p: figure, items: list[tuple[str, list]]) -> None:
-    """The legend above the panel, outside the data; click an entry to hide its series."""
-    legend = Legend(items=[LegendItem(label=lab, renderers=r) for lab, r in items if r],
-                    orientation="horizontal", click_policy="hide", label_text_font_size="8pt",
-                    spacing=12, padding=2, margin=2)
-    p.add_layout(legend, "above")
+class Legends:
+    """The series of every panel, for the page's own HTML legend above the figures (swatch,
+    label and a checkbox that hides the series). Bokeh's legend re-draws a canvas per entry
+    on every change of data: a third of a zoom's cost on a 1000 km survey."""
+
+    def __init__(self) -> None:
+        self.panels: list[tuple[str, list[dict]]] = []
+
+    def panel(self, name: str) -> list[dict]:
+        self.panels.append((name, []))
+        return self.panels[-1][1]
+
+    @staticmethod
+    def add(entries: list[dict], key: str, label: str, colour: str, renderers: list,
+            dash: str = "solid") -> None:
+        for i, r in enumerate(renderers):
+            r.name = f"{key}/{i}"
+        entries.append({"key": key, "label": label, "colour": colour, "dash": dash,
+                        "names": [r.name for r in renderers]})
+
+    def html(self) -> str:
+        rows = []
+        for name, entries in self.panels:
+            items = "".join(
+                f'<label><input type="checkbox" checked onchange=\'window.tsToggle('
+                f'{html.escape(json.dumps(e["names"]))}, this.checked)\'>'
+                f'<span class="sw" style="border-top: 3px {e["dash"]} {e["colour"]}"></span>'
+                f"{html.escape(e['label'])}</label>" for e in entries)
+            if items:
+                rows.append(f"<div><b>{html.escape(name)}</b> {items}</div>")
+        return f'<div id="ts-legend">{"".join(rows)}</div>'
 
 
 def _band(p: figure, src: ColumnDataSource, lo: str, hi: str, colour: str, alpha: float = 0.22):
@@ -191,105 +230,112 @@ def pack(data: ExploreData, max_bins: int = MAX_BINS) -> tuple[dict, bytes]:
     buf = np.concatenate(parts).astype("<i2").tobytes() if parts else b""
     hi = data.mp0 + data.n0 * data.w0_mi
     meta = {"levels": levels, "cols": cols, "x0": data.mp0, "lo": data.mp0, "hi": hi,
-            "max_bins": max_bins, "m_per_mi": M_PER_MI}
+            "max_bins": max_bins, "m_per_mi": M_PER_MI,
+            "lanes": lane_levels(data.intervals, [lev["w"] for lev in levels])}
     return meta, buf
 
 
-def _lanes(data: ExploreData, x_range: Range1d) -> figure | None:
+def _lane_widths(data: ExploreData, max_bins: int) -> list[float]:
+    return [data.w0_mi * FACTOR ** k for k in range(n_levels(data.n0, max_bins))]
+
+
+def _lanes(data: ExploreData, x_range: Range1d, max_bins: int) -> figure | None:
+    """Features, anomalies and the diagnosis's intervals in lanes; the page swaps in the
+    intervals of the zoom's level (``data.lane_levels``), starting with the coarsest."""
     rows = data.intervals
     lanes = [lane for lane in LANES if any(r["lane"] == lane for r in rows)]
     if not lanes:
         return None
-    src = ColumnDataSource({
-        "lane": [r["lane"] for r in rows], "start": [r["start"] for r in rows],
-        "end": [r["end"] for r in rows], "mid": [0.5 * (r["start"] + r["end"]) for r in rows],
-        "length_m": [(r["end"] - r["start"]) * M_PER_MI for r in rows],
-        "label": [r["label"] for r in rows], "colour": [r["colour"] for r in rows]})
-    p = _figure("Features, anomalies (by severity) and the diagnosis's intervals; hover for "
-                "details", x_range, 40 + 34 * len(lanes), "",
+    src = ColumnDataSource(lane_levels(rows, _lane_widths(data, max_bins)[-1:])[0],
+                           name="lanes")
+    p = _figure("Features, anomalies (by severity) and the diagnosis's intervals; near ones "
+                "merge when zoomed out; hover for details", x_range, 40 + 34 * len(lanes), "",
                 y_range=FactorRange(*reversed(lanes)))
     bars = p.hbar(y="lane", left="start", right="end", height=0.6, source=src,
-                  fill_color="colour", line_color="colour", fill_alpha=0.55)
-    ticks = p.scatter(x="mid", y="lane", source=src, marker="dash", size=9, angle=1.5708,
-                      line_color="colour", line_width=1.5)
-    p.add_tools(HoverTool(renderers=[bars, ticks], tooltips=[
+                  fill_color="colour", line_color="colour", fill_alpha=0.6)
+    p.add_tools(HoverTool(renderers=[bars], tooltips=[
         ("", "@label"), ("mileposts", "@start{0.0000} to @end{0.0000}"),
         ("length", "@length_m{0.0} m")]))
     p.ygrid.grid_line_color = None
     return p
 
 
-def layout(data: ExploreData):
-    """The Bokeh layout: an overview with a draggable window, then the linked panels."""
+def layout(data: ExploreData, max_bins: int = MAX_BINS):
+    """The Bokeh layout (an overview with a draggable window, then the linked panels), its
+    range callback and the page's legend."""
     lo, hi = data.mp0, data.mp0 + data.n0 * data.w0_mi
     x_range = Range1d(lo, hi, bounds=(lo, hi), min_interval=MIN_VIEW_M / M_PER_MI,
                       name="main_x")
-    src = ColumnDataSource(_whole_survey(data), name="bins")
+    src = ColumnDataSource(_whole_survey(data, max_bins), name="bins")
     panels = []
     cols = data.columns
+    legends = Legends()
 
     p = _figure("Effective stiffness KE under one wheel, per rail", x_range, 230, "KE (kN/mm)")
-    items = []
+    items = legends.panel("KE")
     for rail in RAILS:
         if f"ke_{rail}_mean" in cols:
             band = _band(p, src, f"ke_{rail}_min", f"ke_{rail}_max", RAIL_COLOUR[rail])
             line = p.line("x", f"ke_{rail}_mean", source=src, color=RAIL_COLOUR[rail],
                           line_width=1.2)
-            items.append((f"rail {rail}", [band, line]))
-    _legend(p, items)
+            legends.add(items, f"ke_{rail}", f"rail {rail}", RAIL_COLOUR[rail], [band, line])
     panels.append(p)
 
     if data.h_source:
-        p = _figure(f"Sensor reading h of {data.h_source}: measured (band and dark line) "
-                    "against the model (coloured line)", x_range, 210, "h (mm)")
-        items = []
+        p = _figure(f"Sensor reading h of {data.h_source}: measured (dark) against the model "
+                    "(coloured), bin means", x_range, 210, "h (mm)")
+        items = legends.panel("h")
         for rail in RAILS:
             if f"h_{rail}_mean" in cols:
-                band = _band(p, src, f"h_{rail}_min", f"h_{rail}_max", "#888888", 0.25)
-                meas = p.line("x", f"h_{rail}_mean", source=src, color="#222222", line_width=1)
+                meas = p.line("x", f"h_{rail}_mean", source=src, color=MEASURED_COLOUR[rail],
+                              line_width=1)
                 model = p.line("x", f"p_{rail}_mean", source=src, color=RAIL_COLOUR[rail],
                                line_width=1.4)
-                items += [(f"measured {rail}", [band, meas]), (f"model {rail}", [model])]
-        _legend(p, items)
+                legends.add(items, f"h_{rail}", f"measured {rail}", MEASURED_COLOUR[rail],
+                            [meas])
+                legends.add(items, f"p_{rail}", f"model {rail}", RAIL_COLOUR[rail], [model])
         panels.append(p)
         p = _figure("Residual h measured - model: min/max band, RMS line, dashed ± noise "
                     "floor", x_range, 190, "residual (mm)")
-        items = []
+        items = legends.panel("residual")
         for rail in RAILS:
             if f"r_{rail}_rms" in cols:
                 band = _band(p, src, f"r_{rail}_min", f"r_{rail}_max", RAIL_COLOUR[rail], 0.18)
                 rms = p.line("x", f"r_{rail}_rms", source=src, color=RAIL_COLOUR[rail],
                              line_width=1.3)
-                items.append((f"rail {rail}", [band, rms]))
+                legends.add(items, f"r_{rail}", f"rail {rail}", RAIL_COLOUR[rail], [band, rms])
             floor = data.floors.get(rail)
             if floor:
                 for sign in (1, -1):
                     p.add_layout(Span(location=sign * floor, dimension="width",
                                       line_color=RAIL_COLOUR[rail], line_dash="dashed",
                                       line_width=1.2))
-        _legend(p, items)
         panels.append(p)
 
     if data.loads_run:
         p = _figure("Simulated wheel loads of the leading axle (25 Hz): constant stiffness "
                     "(standard analysis) against the measured KE(x)", x_range, 230,
                     "Q (kN)")
-        items = []
+        items = legends.panel("wheel loads")
         for wheel in ("1L", "1R"):
             for case in ("constant", "measured"):
                 key = f"q_{wheel}_{case}"
                 if f"{key}_mean" in cols:
-                    band = _band(p, src, f"{key}_min", f"{key}_max", CASE_COLOUR[case], 0.15)
-                    line = p.line("x", f"{key}_mean", source=src, color=CASE_COLOUR[case],
-                                  line_dash=WHEEL_DASH[wheel], line_width=1.2)
-                    items.append((f"{wheel} {case}", [band, line]))
-        _legend(p, items)
+                    shown = [] if f"{key}_min" not in cols else [
+                        _band(p, src, f"{key}_min", f"{key}_max", CASE_COLOUR[case], 0.15)]
+                    shown.append(p.line("x", f"{key}_mean", source=src, color=CASE_COLOUR[case],
+                                        line_dash=WHEEL_DASH[wheel], line_width=1.2))
+                    legends.add(items, key, f"{wheel} {case}", CASE_COLOUR[case], shown,
+                                WHEEL_DASH[wheel])
         panels.append(p)
 
-    lanes = _lanes(data, x_range)
+    lanes = _lanes(data, x_range, max_bins)
     if lanes is not None:
         panels.append(lanes)
     panels[-1].xaxis.axis_label = "milepost (mi)"
+    for p in panels[:-1]:  # one milepost axis, at the bottom: every other one costs a zoom the
+        p.xaxis.major_label_text_font_size = "0pt"  # measuring of its tick labels
+        p.xaxis.major_label_standoff = 0
 
     overview = figure(height=110, width=WIDTH_PX, x_range=(lo, hi), tools="",
                       toolbar_location=None, min_border_left=80, min_border_right=20,
@@ -313,15 +359,15 @@ def layout(data: ExploreData):
         warnings.filterwarnings("ignore", message="found multiple competing values")
         grid = gridplot([[overview]] + [[p] for p in panels], merge_tools=True,
                         toolbar_location="right")
-    return grid, update
+    return grid, legends
 
 
-def _whole_survey(data: ExploreData) -> dict[str, np.ndarray]:
-    """The coarsest level of every column (float32): what the first view shows, so the
+def _whole_survey(data: ExploreData, max_bins: int = MAX_BINS) -> dict[str, np.ndarray]:
+    """The coarsest level of every column: what the first view shows, so the
     figures have data, and ranges, before the page's script runs."""
-    k = n_levels(data.n0)
+    k = n_levels(data.n0, max_bins)
     w = data.w0_mi * FACTOR ** (k - 1)
-    out = {name: pyramid(v, data.counts[name], data.kinds[name], k)[-1].astype(np.float32)
+    out = {name: pyramid(v, data.counts[name], data.kinds[name], k)[-1]
            for name, v in data.columns.items()}
     n = next(iter(out.values())).size if out else 0
     return {"x": (data.mp0 + (np.arange(n) + 0.5) * w), **out}
@@ -338,12 +384,13 @@ def _coarse_line(data: ExploreData) -> tuple[list, list]:
     return x.tolist(), [None if not np.isfinite(v) else float(v) for v in y]
 
 
-def render(data: ExploreData, *, title: str) -> str:
-    """The whole HTML document (BokehJS inline, the pyramid inline as base64)."""
+def render(data: ExploreData, *, title: str, max_bins: int = MAX_BINS) -> str:
+    """The whole HTML document (BokehJS inline, the pyramid inline as base64). ``max_bins``
+    per view (a bench sets it to the finest level's size: no decimation)."""
     from bokeh.document import Document
 
-    grid, _ = layout(data)
-    meta, buf = pack(data)
+    grid, legends = layout(data, max_bins)
+    meta, buf = pack(data, max_bins)
     doc = Document()
     doc.add_root(grid)
     doc.js_on_event(DocumentReady, CustomJS(code="window.tsReady();"))
@@ -363,11 +410,11 @@ def render(data: ExploreData, *, title: str) -> str:
         f"<h1>{html.escape(title)}</h1><p>{facts}.</p>"
         "<p>Mouse wheel over a panel: zoom the mileposts; drag: pan; the magnifier in the "
         "toolbar: zoom to a dragged box; the arrows: back to the whole survey. Every panel "
-        "follows. Click a legend entry to hide its series.</p>"
+        "follows. Untick a series above the figures to hide it.</p>"
         '<form id="ts-goto" onsubmit="window.tsGoto(this.elements.mp.value); return false;">'
         '<label>Go to milepost <input name="mp" size="22" placeholder="e.g. 512.3 or '
         '512.3-514"></label> <button type="submit">go</button></form>'
-        f'<div id="ts-status"></div>{notes}{floor}{div}'
+        f'<div id="ts-status"></div>{notes}{floor}{legends.html()}{div}'
         f'<script type="application/json" id="ts-meta">{json.dumps(meta)}</script>'
         f'<script type="application/octet-stream" id="ts-data">'
         f"{base64.b64encode(buf).decode('ascii')}</script>{script}</body></html>\n")
