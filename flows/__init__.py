@@ -2,7 +2,7 @@
 
 import os
 
-# Offline by design (shared/notes/stack.md): no telemetry, and a patient temporary server.
+# Offline by design (README, "Running offline"): no telemetry, and a patient temporary server.
 os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")

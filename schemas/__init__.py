@@ -9,8 +9,8 @@ derive, never copy by hand:
 
 Why not dataframely: its ``filter`` reports rule-level failures for whole frames; ingest needs
 per-row ``(file, line, column, reason)`` records computed batch by batch while streaming, which
-these ~150 lines give directly. The raw schemas follow ``shared/spec/inputs.md`` and the
-warehouse schemas ``shared/spec/outputs.md`` (contract v1).
+these ~150 lines give directly. The raw schemas follow ``docs/inputs.md`` and the
+warehouse schemas ``docs/outputs.md`` (contract v1).
 """
 
 from __future__ import annotations

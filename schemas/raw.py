@@ -1,4 +1,4 @@
-"""Raw survey files, contract v1 (``shared/spec/inputs.md``).
+"""Raw survey files, contract v1 (``docs/inputs.md``).
 
 Bounds are plausibility limits: a value outside them is a corrupt sample, quarantined with
 its reason, not a physical extreme that the pipeline should process.

@@ -1,4 +1,4 @@
-"""Warehouse tables, contract v1 (``shared/spec/outputs.md``); views are derived from these."""
+"""Warehouse tables, contract v1 (``docs/outputs.md``); views are derived from these."""
 
 from __future__ import annotations
 
