@@ -59,8 +59,12 @@ class Page(HTMLParser):
 
 
 def _parse(path: Path) -> Page:
+    return parse_text(path.read_text(encoding="utf-8"))
+
+
+def parse_text(text: str) -> Page:
     page = Page()
-    page.feed(path.read_text(encoding="utf-8"))
+    page.feed(text)
     return page
 
 

@@ -21,10 +21,11 @@ import io
 import shutil
 from collections import Counter
 
+import numpy as np
 import polars as pl
 import pytest
 from PIL import Image
-from report_page import _parse, _sql  # tests/report_page.py
+from report_page import _parse, _sql, parse_text  # tests/report_page.py
 
 from pipeline.chain import SurveyChain
 from pipeline.report import sections as rs
@@ -177,3 +178,62 @@ def test_free_text_is_escaped():
     })
     body = rs.anomalies_section(df).body
     assert "<b>" not in body and "switch &lt;b&gt;SW&amp;1&lt;/b&gt;" in body
+
+
+def test_long_tables_show_the_worst_rows_and_say_how_many():
+    n = rs.MAX_ANOMALY_ROWS + 35
+    df = pl.DataFrame({
+        "kind": ["soft_track"] * n, "severity": ["low"] * (n - 1) + ["high"],
+        "rail": ["L"] * n, "milepost_start": [float(i) for i in range(n)],
+        "milepost_end": [i + 0.01 for i in range(n)], "value": [12.0] * n,
+        "threshold": [14.0] * n, "unit": ["MPa"] * n, "feature": [None] * n,
+        "feature_distance_m": [None] * n})
+    page = parse_text(rs.anomalies_section(df).body)
+    table = page.tables["anomalies-table"]
+    assert len(table) == rs.MAX_ANOMALY_ROWS
+    assert table[0][2] == "high"  # the worst is among those shown, first
+    assert f"The first {rs.MAX_ANOMALY_ROWS} of {n} anomalies" in rs.anomalies_section(df).body
+
+
+def test_model_run_parameters_read_as_rounded_key_values():
+    text = ('{"vehicle": "hopper286k", "constant_KE_kN_per_mm": 15.872580000000003, '
+            '"effects": [], "options": {"inversion": "winkler", "y_c_mm": 5.0}}')
+    assert rs.readable_json(text) == ("constant_KE_kN_per_mm 15.87; effects none; "
+                                      "options.inversion winkler; options.y_c_mm 5; "
+                                      "vehicle hopper286k")
+    assert rs.readable_json('{"passes/P1:h_left": 0.16987751138120896}') == \
+        "passes/P1:h_left 0.1699"
+    assert rs.readable_json(None) == "" and rs.readable_json("not json") == "not json"
+
+
+def test_binned_h_panels_draw_bin_means_and_envelopes():
+    from pipeline.report import fit
+
+    mp = np.linspace(0.0, 1.0, 20_001)
+    y = np.where(np.arange(mp.size) % 2 == 0, 1.0, 3.0)  # a noisy channel: 1, 3, 1, 3 ...
+    x, (s,) = fit.binned(mp, 0.0, 1.0, y, n_bins=100)
+    assert x.size == 100 and x[0] == pytest.approx(0.005)
+    np.testing.assert_allclose(s["mean"], 2.0, atol=0.02)
+    assert np.all(s["min"] == 1.0) and np.all(s["max"] == 3.0)
+    np.testing.assert_allclose(s["rms"], np.sqrt(5.0), atol=0.02)
+    x, (s,) = fit.binned(mp[:10], 0.0, 1.0, y[:10], n_bins=100)
+    assert np.isnan(s["mean"][50])  # empty bins are gaps, not zeros
+
+
+def test_in_chromium_the_page_is_short_and_its_tables_wrap(built):
+    """The page as a reader sees it, in Debian's chromium at 1280 px: under 20,000 px tall,
+    nothing wider than the window (tables wrap), no console error, no request."""
+    from browser import browser, open_offline  # tests/browser.py
+
+    with browser() as b:
+        page, problems = open_offline(b, built["html"], viewport=(1280, 900))
+        page.goto(built["html"].as_uri())
+        page.wait_for_load_state("load")
+        height = page.evaluate("document.documentElement.scrollHeight")
+        wide = page.evaluate("""() => Array.from(document.querySelectorAll('table'))
+            .filter(t => t.getBoundingClientRect().right > window.innerWidth + 1)
+            .map(t => t.id || t.caption || 'table')""")
+        page.screenshot(path=str(built["tmp"] / "report.png"), full_page=True)
+    assert height < 20_000
+    assert wide == []
+    assert problems == {"console": [], "pageerror": [], "network": []}

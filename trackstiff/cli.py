@@ -265,7 +265,7 @@ def _print_compare(cmp: dict, effects: list[str]) -> None:
 
 def cmd_report(args: argparse.Namespace) -> int:
     checks.in_range("--dpi", args.dpi, 30, 600)
-    checks.in_range("--worst", args.worst, 0)
+    checks.in_range("--worst", args.worst, 0, 6)  # pipeline.report.sections.MAX_WORST
     out = checks.output_file(args.output or Path(f"report-{args.survey_id}.html"))
     checks.published(args.warehouse, args.survey_id)
     from tqdm import tqdm
@@ -496,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, default=None,
                    help="HTML file to write (default report-SURVEY_ID.html)")
     p.add_argument("--worst", type=int, default=3,
-                   help="anomalies that get a wheel-load figure (default 3)")
+                   help="anomalies that get a wheel-load figure (0-6; default 3)")
     p.add_argument("--no-seed-figures", action="store_true",
                    help="skip the seed paper's figures (they ride the hopper: a few seconds)")
     p.add_argument("--dpi", type=int, default=110, help="figure resolution (30-600; default 110)")

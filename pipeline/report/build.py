@@ -23,6 +23,7 @@ import polars as pl
 import pipeline
 from pipeline.errors import TrackstiffError
 from pipeline.report import data as rd
+from pipeline.report import fit as rfit
 from pipeline.report import html as h
 from pipeline.report import lab as rlab
 from pipeline.report import sections as rs
@@ -35,7 +36,8 @@ REFERENCE_PNGS = ("fig3_switch_pair.png", "fig4_switch_close.png", "fig5_road_cr
 
 @dataclass(frozen=True)
 class ReportOptions:
-    """``n_worst`` anomalies get a wheel-load figure; ``seed_figures`` rides the hopper for the
+    """``n_worst`` anomalies get a wheel-load figure (at most ``sections.MAX_WORST``);
+    ``seed_figures`` rides the hopper for the
     paper's figures (a few seconds); ``dpi`` of the PNGs; ``max_panel_mi`` miles of survey per
     stiffness figure."""
 
@@ -134,7 +136,7 @@ def wheel_loads_step(ctx: ReportContext) -> h.Section:
         return rs.wheel_loads_section([], note="No simulation is published for this survey "
                                                "(it was run without the vehicle simulation).")
     panels = []
-    for w in rs.worst_windows(ctx.anomalies, ctx.options.n_worst):
+    for w in rs.worst_windows(ctx.anomalies, min(ctx.options.n_worst, rs.MAX_WORST)):
         loads = rd.wheel_loads_window(ctx.src, sim["model_run_id"], w["wheel"], w["lo_mi"],
                                       w["hi_mi"])
         if loads.filter(pl.col("stiffness_case") == "measured").height < 2:
@@ -221,7 +223,7 @@ def model_fit_step(ctx: ReportContext) -> h.Section:
     th = load_thresholds().feature
     stretches = rlab.failing_stretches(ctx.residuals, ctx.features, reach_m=th.reach.value,
                                        tie_m=th.tie.value)
-    return rlab.model_fit_section(ctx.residuals, stretches,
+    return rfit.model_fit_section(ctx.residuals, stretches,
                                   max_panel_mi=ctx.options.max_panel_mi, dpi=ctx.options.dpi)
 
 

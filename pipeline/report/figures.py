@@ -41,7 +41,6 @@ from pipeline.vehicle.model import BASELINE_LAWS, WHEEL_NAMES, ForceLaws, Track,
 from pipeline.vehicle.params import VehicleParams
 
 SPEED_50MPH_MPS = 50.0 * M_PER_MI / 3600.0  # 22.352 m/s, the paper's simulation speed
-FT_PER_MI = 5280.0
 MARGIN_M = 20.0  # peak increments are taken over each feature +- this distance
 
 # case -> (colour, line style, legend label); the paper's colours where it names them
@@ -409,7 +408,6 @@ def _ke_panel(ax, stiffness: pl.DataFrame, rail: str, lo: float, hi: float,
         ax.axhline(constant_KE, color=_style("constant")[0], lw=1.0, label="KE, constant")
     ax.set_ylabel(f"KE rail {rail}\n(kN/mm)")
     ax.set_ylim(bottom=0)
-    ax.legend(fontsize=7, loc="upper left", ncols=3)
 
 
 def fig_wheel_load(loads: pl.DataFrame, features: pl.DataFrame, *,
@@ -421,8 +419,9 @@ def fig_wheel_load(loads: pl.DataFrame, features: pl.DataFrame, *,
                    width_in: float = 10.0) -> Figure:
     """Wheel ``wheel``'s vertical load (kN) against milepost over ``window_mi``, one line per
     case (``cases``: which and in what order; default all), listed features shaded, a top axis
-    in feet from ``ref_milepost``, ``edges`` (label -> milepost) as dashed marks, and (with a
-    constant case) a lower panel of Q - Q(constant): the part of the load due to KE(x).
+    in metres from ``ref_milepost``, ``edges`` (label -> milepost) as dashed marks, and (with a
+    constant case) a lower panel of Q - Q(constant): the part of the load due to KE(x). One
+    legend for every panel, above them (outside the data).
 
     ``stiffness``: published STIFFNESS rows (``milepost``, ``rail``, ``KE_kN_per_mm``,
     ``inversion``) add a top panel of the measured KE on the wheel's rail, per inversion, with
@@ -438,7 +437,7 @@ def fig_wheel_load(loads: pl.DataFrame, features: pl.DataFrame, *,
     panels = ["ke"] if stiffness is not None else []
     panels += ["q"] + (["diff"] if show_diff else [])
     heights = {"ke": 1.0, "q": 2.2, "diff": 1.0}
-    fig = _figure(width_in, 1.6 + 1.5 * sum(heights[k] for k in panels))
+    fig = _figure(width_in, 1.5 + 1.05 * sum(heights[k] for k in panels))
     axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False,
                         height_ratios=[heights[k] for k in panels])[:, 0]
     by = dict(zip(panels, axes, strict=True))
@@ -467,12 +466,17 @@ def fig_wheel_load(loads: pl.DataFrame, features: pl.DataFrame, *,
                        transform=a.get_xaxis_transform())
         a.grid(alpha=0.3)
     ax.set_ylabel(f"vertical load, wheel {wheel} (kN)")
-    axes[0].set_title(title, fontsize=10)
-    ax.legend(fontsize=8, loc="lower right")
+    axes[0].set_title(title, fontsize=10)  # the legend goes above it, outside the axes
+    handles: dict[str, object] = {}
+    for a in axes:
+        for h, lab in zip(*a.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="outside upper center", fontsize=8,
+               ncols=min(len(handles), 4), frameon=False)
     ax.set_xlim(lo, hi)
-    feet = axes[0].secondary_xaxis("top", functions=(lambda mp: (mp - ref_milepost) * FT_PER_MI,
-                                                lambda ft: ref_milepost + ft / FT_PER_MI))
-    feet.set_xlabel(f"feet from milepost {ref_milepost:.4f}")
+    metres = axes[0].secondary_xaxis("top", functions=(
+        lambda mp: (mp - ref_milepost) * M_PER_MI, lambda m: ref_milepost + m / M_PER_MI))
+    metres.set_xlabel(f"metres from milepost {ref_milepost:.4f}")
     bottom = axd if axd is not None else ax
     if axd is not None:
         axd.axhline(0.0, color="k", lw=0.6)
@@ -512,13 +516,13 @@ def fig_switch_pair(loads: pl.DataFrame, features: pl.DataFrame,
                     cases: tuple[str, ...] = ("constant", "winkler", "measured"),
                     speed_mph: float = 50.0, **kw) -> Figure:
     """Figure 3: both switches of a pair (default: the closest pair), constant against
-    Winkler (or the warehouse's ``measured``), feet from the first switch's start."""
+    Winkler (or the warehouse's ``measured``), metres from the first switch's start."""
     a, b = names or closest_switch_pair(features)
     fa, fb = _feature(features, "switch", a), _feature(features, "switch", b)
     lo = min(_span(fa)[0], _span(fb)[0]) - margin_m / M_PER_MI
     hi = max(_span(fa)[1], _span(fb)[1]) + margin_m / M_PER_MI
-    gap_ft = abs(fb["milepost_start"] - fa["milepost_start"]) * FT_PER_MI
-    title = (f"Vertical wheel loads across switches {a} and {b} ({gap_ft:.0f} ft apart), "
+    gap_m = abs(fb["milepost_start"] - fa["milepost_start"]) * M_PER_MI
+    title = (f"Vertical wheel loads across switches {a} and {b} ({gap_m:.0f} m apart), "
              f"{speed_mph:g} mph")
     return fig_wheel_load(loads, features, window_mi=(lo, hi), ref_milepost=fa["milepost_start"],
                           title=title, cases=cases, **kw)

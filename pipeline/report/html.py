@@ -21,6 +21,7 @@ import polars as pl
 from matplotlib.figure import Figure
 
 DPI = 110  # 10 in wide figures -> 1100 px: sharp on a laptop screen, ~100-200 kB each
+LONG_TOKEN = 24  # a cell word longer than this (JSON, ids) may break anywhere: tables wrap
 
 CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #222;
@@ -29,10 +30,13 @@ h1 { font-size: 1.6em; margin: 0.8em 0 0.2em; }
 h2 { font-size: 1.3em; border-bottom: 2px solid #ccc; padding-bottom: 0.2em; margin-top: 1.8em; }
 h3 { font-size: 1.05em; margin: 1.2em 0 0.4em; }
 nav ol { columns: 2; margin: 0.4em 0 1em; }
-table { border-collapse: collapse; margin: 0.5em 0 1em; font-size: 0.86em; }
-th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; vertical-align: top; }
+table { border-collapse: collapse; margin: 0.5em 0 1em; font-size: 0.86em; max-width: 100%; }
+th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; vertical-align: top;
+         overflow-wrap: break-word; }
 th { background: #f0f0f0; text-align: left; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+td.long { overflow-wrap: anywhere; min-width: 12em; }
+td.wide { min-width: 16em; }
 tr:nth-child(even) td { background: #fafafa; }
 dl.meta { display: grid; grid-template-columns: max-content auto; gap: 0.15em 1em;
           font-size: 0.9em; }
@@ -130,9 +134,11 @@ def table(df: pl.DataFrame, columns: Sequence[Column], *, table_id: str | None =
         cells = []
         for c in columns:
             v = values[c.name][i]
-            text = esc((c.fmt or default_fmt)(v))
-            classes = [k for k in ("num" if c.numeric else None, c.css(v) if c.css else None)
-                       if k]
+            raw = (c.fmt or default_fmt)(v)
+            text = esc(raw)
+            long = "long" if max(map(len, raw.split()), default=0) > LONG_TOKEN else None
+            classes = [k for k in ("num" if c.numeric else None, c.css(v) if c.css else None,
+                                   long) if k]
             cls = f' class="{" ".join(classes)}"' if classes else ""
             cells.append(f"<td{cls}>{text}</td>")
         rows.append("<tr>" + "".join(cells) + "</tr>")
@@ -140,6 +146,18 @@ def table(df: pl.DataFrame, columns: Sequence[Column], *, table_id: str | None =
     cap = f"<caption>{esc(caption)}</caption>" if caption else ""
     return (f"<table{tid}>{cap}<thead><tr>{head}</tr></thead><tbody>" + "".join(rows)
             + "</tbody></table>")
+
+
+def capped_table(df: pl.DataFrame, columns: Sequence[Column], n: int, *, what: str,
+                 where: str, table_id: str | None = None) -> str:
+    """The first ``n`` rows of ``df`` (already in reading order) as a table, with a note
+    saying how many rows there are and where the rest are (``where``, HTML): a long survey's
+    section stays short."""
+    note = ""
+    if df.height > n:
+        note = paragraph(f"The first {n} of {df.height} {esc(what)} ({where}); every row is in "
+                         "the warehouse.", note=True)
+    return note + table(df.head(n), columns, table_id=table_id)
 
 
 def default_fmt(v: Any) -> str:

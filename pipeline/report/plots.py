@@ -26,6 +26,7 @@ RAIL_COLOUR = {"L": "tab:blue", "R": "tab:purple"}
 BIN_M = 10.0
 MIN_SHADE_FRACTION = 0.002  # a 5 m stretch on an 8 km panel still shows: at least 0.2 % wide
 MAX_FEATURE_LABELS = 25  # more than this on one panel: marks without names
+ENVELOPE_BINS = 2200  # min/max per bin when a line is longer: two bins a pixel at 1100 px
 
 
 def segments(lo_mi: float, hi_mi: float, *, max_mi: float = 5.0,
@@ -47,7 +48,31 @@ def _with_gaps(mp: np.ndarray, y: np.ndarray, gap_mi: float) -> tuple[np.ndarray
     return np.insert(mp, cut, np.nan), np.insert(y.astype(float), cut, np.nan)
 
 
-def _figure(width_in: float, height_in: float) -> Figure:
+def envelope(x: np.ndarray, *ys: np.ndarray, n_bins: int = ENVELOPE_BINS) -> list[np.ndarray]:
+    """A line of ``x`` (increasing) and ``ys`` cut to at most ``2 n_bins`` points: per bin of
+    equal ``x`` width its first ``x`` with each y's minimum and its last with the maximum, so a
+    long panel draws no more than a short one and no spike is lost (NaN gaps kept)."""
+    if x.size <= 2 * n_bins:
+        return [x, *ys]
+    lo, hi = float(np.nanmin(x)), float(np.nanmax(x))
+    b = np.minimum(((x - lo) / max(hi - lo, 1e-12) * n_bins).astype(np.int64), n_bins - 1)
+    starts = np.flatnonzero(np.r_[True, np.diff(b) != 0])
+    ends = np.r_[starts[1:], x.size] - 1
+    xs = np.column_stack([x[starts], x[ends]]).ravel()
+    with np.errstate(invalid="ignore"):
+        return [xs, *(np.column_stack([np.fmin.reduceat(y, starts), np.fmax.reduceat(y, starts)])
+                      .ravel() for y in ys)]
+
+
+def outside_legend(fig: Figure, handles: list, *, ncols: int = 4, fontsize: float = 7.5) -> None:
+    """One legend for the figure, above its axes: never on the data."""
+    if handles:
+        fig.legend(handles=handles, loc="outside upper center", fontsize=fontsize,
+                   ncols=min(len(handles), ncols), frameon=False)
+
+
+def new_figure(width_in: float, height_in: float) -> Figure:
+    """A figure on its own Agg canvas (no pyplot state), laid out by constrained layout."""
     fig = Figure(figsize=(width_in, height_in), layout="constrained")
     FigureCanvasAgg(fig)
     return fig
@@ -61,12 +86,12 @@ def fig_stiffness_overview(binned: pl.DataFrame, anomalies: pl.DataFrame,
     """KE (kN/mm) of the 10 m bins against milepost over ``window_mi``, one panel per rail.
 
     Anomaly stretches are shaded on the rails they concern (``both``: both panels), coloured
-    by severity; listed features (curves excepted) are marked and named along the top;
+    by severity; listed features (curves excepted) are marked, and named on a top axis;
     ``soft_spots`` (a synthetic truth's) are hatched along the bottom; the constant KE of the
     standard analysis is a dashed line.
     """
     lo, hi = sorted(window_mi)
-    fig = _figure(width_in, 5.2)
+    fig = new_figure(width_in, 5.6)
     axes = fig.subplots(2, 1, sharex=True)
     min_w = MIN_SHADE_FRACTION * (hi - lo)
     an = anomalies.filter((pl.col("milepost_end") >= lo) & (pl.col("milepost_start") <= hi))
@@ -79,9 +104,9 @@ def fig_stiffness_overview(binned: pl.DataFrame, anomalies: pl.DataFrame,
         top = max(top, 1.3 * constant_KE_kN_per_mm)
     for ax, rail in zip(axes, ("L", "R"), strict=True):
         rows = inside.filter(pl.col("rail") == rail).sort("milepost")
-        m, ke = _with_gaps(rows["milepost"].to_numpy(),
-                           rows["KE_kN_per_mm"].fill_null(np.nan).to_numpy(),
-                           1.5 * BIN_M / M_PER_MI)
+        m, ke = _with_gaps(*envelope(rows["milepost"].to_numpy(),
+                                     rows["KE_kN_per_mm"].fill_null(np.nan).to_numpy()),
+                           1.5 * max(BIN_M / M_PER_MI, (hi - lo) / ENVELOPE_BINS))
         ax.plot(m, ke, color=RAIL_COLOUR[rail], lw=0.9)
         if constant_KE_kN_per_mm is not None:
             ax.axhline(constant_KE_kN_per_mm, color="tab:green", ls="--", lw=1.0)
@@ -104,11 +129,14 @@ def fig_stiffness_overview(binned: pl.DataFrame, anomalies: pl.DataFrame,
         ax.set_ylim(0, top)
         ax.set_ylabel(f"KE rail {rail} (kN/mm)")
         ax.grid(alpha=0.3)
-    if feats.height <= MAX_FEATURE_LABELS:
-        for a, b, name, kind in feats.select("milepost_start", "milepost_end", "name",
-                                             "kind").iter_rows():
-            axes[0].text(0.5 * (a + b), 0.98, name or kind, rotation=90, ha="right", va="top",
-                         fontsize=7, color="0.3", transform=axes[0].get_xaxis_transform())
+    if 0 < feats.height <= MAX_FEATURE_LABELS:  # names above the data, on a top axis
+        top_axis = axes[0].secondary_xaxis("top")
+        mids = [0.5 * (a + b) for a, b in zip(feats["milepost_start"], feats["milepost_end"],
+                                              strict=True)]
+        top_axis.set_xticks(mids, [n or k for n, k in zip(feats["name"], feats["kind"],
+                                                           strict=True)],
+                            rotation=90, fontsize=6.5, color="0.3")
+        top_axis.tick_params(length=2, pad=1)
     handles = [Line2D([], [], color=RAIL_COLOUR[r], label=f"KE rail {r}, 10 m bins")
                for r in ("L", "R")]
     if constant_KE_kN_per_mm is not None:
@@ -122,7 +150,6 @@ def fig_stiffness_overview(binned: pl.DataFrame, anomalies: pl.DataFrame,
     if soft_spots is not None and soft_spots.height:
         handles.append(Patch(fill=False, hatch="///", edgecolor="0.3",
                              label="soft spot (synthetic truth)"))
-    axes[0].legend(handles=handles, fontsize=7, loc="lower left", ncols=min(len(handles), 4))
     axes[0].set_xlim(lo, hi)
     fmt = ScalarFormatter(useOffset=False)
     fmt.set_scientific(False)
@@ -130,4 +157,5 @@ def fig_stiffness_overview(binned: pl.DataFrame, anomalies: pl.DataFrame,
     axes[1].set_xlabel("milepost (mi)")
     if title:
         axes[0].set_title(title, fontsize=10)
+    outside_legend(fig, handles)
     return fig

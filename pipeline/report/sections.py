@@ -3,10 +3,12 @@ returning an :class:`~pipeline.report.html.Section`. None reads the warehouse (t
 :mod:`pipeline.report.build`'s job), so a new section is one more function here and one more
 step there, and the others stay as they are.
 
-Sections (anchor ids): ``survey`` (metadata and model runs), ``stiffness`` (KE by milepost,
-anomalies shaded), ``anomalies`` (every row, by severity), ``wheel-loads`` (the worst few
-anomalies, constant against measured stiffness), ``seed-figures`` (the paper's figures 3-5
-for this survey).
+Sections (anchor ids): ``survey`` (metadata and the latest model runs), ``stiffness`` (KE by
+milepost, anomalies shaded), ``anomalies`` (the worst rows, by severity, with the count),
+``wheel-loads`` (the worst few anomalies, constant against measured stiffness),
+``seed-figures`` (the paper's figures 3-5 for this survey). The model lab's are in
+:mod:`pipeline.report.fit` and :mod:`pipeline.report.lab`. Every section is capped (figures,
+rows) so the page stays under about 20,000 px on any survey (docs/report.md).
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ SEVERITY_ORDER = ("high", "medium", "low")
 LOWER_IS_WORSE = frozenset({"soft_track", "wheel_unloading"})  # value below threshold is bad
 WINDOW_PAD_M = 60.0  # wheel-load plot: anomaly stretch +- this
 MIN_WINDOW_M = 200.0  # and at least this wide, so the load's build-up and ring-down show
+MAX_WORST = 6  # wheel-load figures at most, whatever --worst asks
+MAX_ANOMALY_ROWS = 25  # the anomalies table shows the worst rows and says how many there are
+MAX_RUN_ROWS = 10  # the model runs table: the latest
+MAX_STIFFNESS_PANELS = 3
 KE_MEDIAN_SAMPLES = 5  # KE panel of the wheel-load figures: running median over ~1 m (0.25 m)
 CASE_LABEL = {"constant": "constant", "measured": "measured", "winkler": "Winkler",
               "cubic": "cubic (secant)", "cubic_law": "cubic contact law"}
@@ -78,25 +84,47 @@ def header_section(survey: dict, runs: pl.DataFrame) -> h.Section:
     ]
     body = h.definition_list(meta)
     if runs.height:
-        shown = runs.with_columns(
-            params=pl.col("params").map_elements(_compact_json, return_dtype=pl.String),
-            rmse=pl.col("rmse").map_elements(_compact_json, return_dtype=pl.String))
-        body += "<h3>Model runs</h3>" + h.table(shown, [
+        shown = runs.reverse().with_columns(  # latest first
+            params=pl.col("params").map_elements(readable_json, return_dtype=pl.String),
+            rmse=pl.col("rmse").map_elements(readable_json, return_dtype=pl.String))
+        body += "<h3>Model runs</h3>" + h.capped_table(shown, [
             h.Column("model_run_id", "model run"), h.Column("kind", "kind"),
-            h.Column("effects", "effects"), h.Column("params", "parameters"),
-            h.Column("rmse", "RMSE by channel"), h.Column("created_at", "created (UTC)",
-                                                          fmt=_when),
-        ], table_id="model-runs-table")
+            h.Column("effects", "effects", fmt=lambda v: ", ".join(v or []) or "none"),
+            h.Column("params", "parameters", css=lambda _v: "wide"),
+            h.Column("rmse", "RMSE by channel", css=lambda _v: "wide"),
+            h.Column("created_at", "created (UTC)", fmt=_when),
+        ], MAX_RUN_ROWS, what="model runs", where="latest first; the <code>model_runs</code> "
+           "view", table_id="model-runs-table")
     else:
         body += h.paragraph("No model run is recorded for this survey.", note=True)
     return h.Section("survey", f"Survey {s['survey_id']}", body)
 
 
-def _compact_json(text: str | None) -> str:
+def _num4(v: object) -> str:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return str(v)
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _flat(value: object, prefix: str = "") -> list[str]:
+    if isinstance(value, dict):
+        return [item for k, v in sorted(value.items())
+                for item in _flat(v, f"{prefix}{k}" if not prefix else f"{prefix}.{k}")]
+    if isinstance(value, list):
+        text = ", ".join(_num4(v) if not isinstance(v, (dict, list)) else
+                         json.dumps(v, separators=(",", ":")) for v in value) or "none"
+        return [f"{prefix} {text}".strip()]
+    return [f"{prefix} {_num4(value)}".strip()]
+
+
+def readable_json(text: str | None) -> str:
+    """A JSON object of ``model_runs`` (parameters, RMSE by channel) as ``key value`` items
+    separated by semicolons, nested keys dotted, numbers to 4 significant digits
+    (``{"y_c_mm": 5.0, "effects": []}`` -> ``effects none; y_c_mm 5``)."""
     if not text:
         return ""
     try:
-        return json.dumps(json.loads(text), separators=(", ", ": "), sort_keys=True)
+        return "; ".join(_flat(json.loads(text)))
     except ValueError:
         return text
 
@@ -171,7 +199,10 @@ def anomalies_section(anomalies: pl.DataFrame) -> h.Section:
 
 def _anomaly_table(anomalies: pl.DataFrame) -> str:
     ranked = rank_anomalies(anomalies).with_row_index("rank", offset=1)
-    return h.table(ranked, ANOMALY_COLUMNS, table_id="anomalies-table")
+    return h.capped_table(ranked, ANOMALY_COLUMNS, MAX_ANOMALY_ROWS, what="anomalies",
+                          where="worst first; the <code>anomalies</code> view, or "
+                                "<code>trackstiff explore</code> to see them along the track",
+                          table_id="anomalies-table")
 
 
 # ------------------------------------------------------------------------------ stiffness
@@ -189,7 +220,7 @@ def stiffness_section(binned: pl.DataFrame, anomalies: pl.DataFrame, features: p
                                      note=True))
     lo, hi = float(binned["milepost_start"].min()), float(binned["milepost_end"].max())
     inversion = ", ".join(sorted(binned["inversion"].unique().to_list()))
-    panels = segments(lo, hi, max_mi=max_panel_mi)
+    panels = segments(lo, hi, max_mi=max_panel_mi, max_n=MAX_STIFFNESS_PANELS)
     body = h.paragraph(
         f"Effective stiffness KE under one wheel (kN/mm), 10 m bins (<code>stiffness_10m</code>:"
         f" yr averaged over the bin, then inverted), {h.esc(inversion)} inversion. Shaded: "
