@@ -74,7 +74,7 @@ def browser_cpu_s() -> float:
     return total
 
 
-def measure(path: Path, runs: int) -> dict:
+def measure(path: Path, runs: int, timeout_s: float = 120.0) -> dict:
     opens, decodes, zooms, open_cpu = [], [], {}, []
     with browser() as b:
         for _ in range(runs):
@@ -82,7 +82,7 @@ def measure(path: Path, runs: int) -> dict:
             c0 = browser_cpu_s()
             t0 = time.perf_counter()
             page.goto(path.as_uri())
-            page.wait_for_function("window.TS_READY === true", timeout=120_000)
+            page.wait_for_function("window.TS_READY === true", timeout=timeout_s * 1e3)
             two_frames(page)
             opens.append(page.evaluate("performance.now()") / 1e3)
             wall = time.perf_counter() - t0
@@ -122,7 +122,8 @@ def main() -> int:
         build_s = time.perf_counter() - t0
         path = write_explorer(text, args.out / f"explore-{args.survey}-{max_bins or 'pyr'}.html")
         try:
-            res = measure(path, args.runs)
+            res = measure(path, args.runs if max_bins is None else 1,
+                          120.0 if max_bins is None else 60.0)
         except Exception as exc:  # the naive page may never get there
             print(f"## {label}\n\nfile {path.stat().st_size / 1e6:.1f} MB, built in "
                   f"{build_s:.1f} s; did not open: {type(exc).__name__}: "

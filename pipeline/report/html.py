@@ -22,6 +22,7 @@ from matplotlib.figure import Figure
 
 DPI = 110  # 10 in wide figures -> 1100 px: sharp on a laptop screen, ~100-200 kB each
 LONG_TOKEN = 24  # a cell word longer than this (JSON, ids) may break anywhere: tables wrap
+DENSE_COLUMNS = 12
 
 CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #222;
@@ -35,7 +36,9 @@ th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; vertical-align: top;
          overflow-wrap: break-word; }
 th { background: #f0f0f0; text-align: left; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
-td.long { overflow-wrap: anywhere; min-width: 12em; }
+td.long { overflow-wrap: anywhere; }
+table.dense { font-size: 0.76em; }
+table.dense th, table.dense td { padding: 0.15em 0.3em; }
 td.wide { min-width: 16em; }
 tr:nth-child(even) td { background: #fafafa; }
 dl.meta { display: grid; grid-template-columns: max-content auto; gap: 0.15em 1em;
@@ -143,6 +146,8 @@ def table(df: pl.DataFrame, columns: Sequence[Column], *, table_id: str | None =
             cells.append(f"<td{cls}>{text}</td>")
         rows.append("<tr>" + "".join(cells) + "</tr>")
     tid = f' id="{esc(table_id)}"' if table_id else ""
+    if len(columns) > DENSE_COLUMNS:  # many columns: smaller type, so the table fits the page
+        tid += ' class="dense"'
     cap = f"<caption>{esc(caption)}</caption>" if caption else ""
     return (f"<table{tid}>{cap}<thead><tr>{head}</tr></thead><tbody>" + "".join(rows)
             + "</tbody></table>")
