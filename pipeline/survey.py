@@ -246,7 +246,7 @@ def open_survey(root: str | Path) -> SurveyFolder:
                 files[key] = path
     for p in sorted(root.iterdir()):
         if _stem(p) not in KNOWN_TOP and not p.name.startswith("."):
-            notes.append(f"{p.name}: not part of the survey format, ignored")
+            notes.append(f"{p}: not part of the survey format, ignored")
     runs: dict[str, list[RunFolder]] = {"validation": [], "passes": []}
     for sub, kind in (("validation", "validation"), ("passes", "pass")):
         folder = root / sub

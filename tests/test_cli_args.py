@@ -120,3 +120,27 @@ def test_synth_takes_the_effects_syntax_and_its_default_id_hides_the_effect(tmp_
                  "--hidden", "cubic_foundation=y_c=4"]) == 2
     assert "exists" in capsys.readouterr().err
     assert blind_survey_id(4, 1.0, None, None) != sid
+
+
+def test_warnings_are_one_line_and_prefect_is_quiet_unless_verbose(monkeypatch, capsys):
+    import os
+
+    from trackstiff import cli
+
+    cli._one_line_warning(UserWarning("x/extra.txt: not part of the survey format, ignored"),
+                          UserWarning, "pipeline/survey.py", 258)
+    assert capsys.readouterr().err == (
+        "trackstiff: warning: x/extra.txt: not part of the survey format, ignored\n")
+    monkeypatch.setenv("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "")  # restored after the test
+    monkeypatch.delenv("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL")
+    cli._quiet_prefect(verbose=True)
+    assert "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL" not in os.environ
+    cli._quiet_prefect(verbose=False)
+    assert os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] == "WARNING"
+    monkeypatch.setenv("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "DEBUG")
+    cli._quiet_prefect(verbose=False)  # an explicit value wins
+    assert os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] == "DEBUG"
+    subs = _subparsers(build_parser())
+    assert "--verbose" in subs["run"].format_help()
+    assert "--verbose" in subs["nightly"].format_help()
+    assert "--verbose" not in subs["serve"].format_help()

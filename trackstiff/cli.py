@@ -8,6 +8,7 @@ ends with its one-line reason and exit status 1.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
@@ -52,6 +53,18 @@ def _check_options(inversion: str, effects: list[str], modules: list[str]) -> No
 
 def _say(msg: str) -> None:
     print(msg, flush=True)
+
+
+def _quiet_prefect(verbose: bool) -> None:
+    """Prefect's console shows warnings and errors only, unless ``verbose`` (its log on the
+    server is kept whole). Set before Prefect loads; an explicit environment value wins."""
+    if not verbose:
+        os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "WARNING")
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as ``trackstiff: warning: MESSAGE`` (no source path, no code line)."""
+    print(f"trackstiff: warning: {message}", file=file or sys.stderr, flush=True)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -393,7 +406,12 @@ INVERSION_HELP = "foundation model of the inversion: winkler (default) or cubic"
 QUIET_HELP = "no progress bar"
 
 
-def _run_options(p: argparse.ArgumentParser, *, modules: bool = True) -> None:
+def _run_options(p: argparse.ArgumentParser, *, modules: bool = True,
+                 verbose: bool = True) -> None:
+    if verbose:
+        p.add_argument("--verbose", action="store_true",
+                       help="show Prefect's log of every flow and task run (default: its "
+                            "warnings and errors only)")
     p.add_argument("--effects", default=None, metavar="SPECS", help=EFFECTS_HELP)
     p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler",
                    help=INVERSION_HELP)
@@ -446,7 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cron", default="0 2 * * *", help="cron schedule (default 0 2 * * *)")
     p.add_argument("--timezone", default="UTC", help="IANA time zone of --cron (default UTC)")
     p.add_argument("--name", default=None, help="deployment name (default: INBOX's folder name)")
-    _run_options(p, modules=False)
+    _run_options(p, modules=False, verbose=False)
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("synth", help="write a synthetic survey with its truth",
@@ -538,6 +556,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     warnings.simplefilter("ignore", ResourceWarning)
+    warnings.simplefilter("once", UserWarning)  # a survey's warning once, not once per step
+    warnings.showwarning = _one_line_warning
+    if args.func is not cmd_serve:
+        _quiet_prefect(getattr(args, "verbose", False))
     try:
         return int(args.func(args) or 0)
     except TrackstiffError as exc:
