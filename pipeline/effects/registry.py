@@ -191,12 +191,12 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
     return name, params
 
 
-def _split_top(text: str) -> list[str]:
-    """``text`` split at the commas and semicolons outside brackets."""
+def _split_top(text: str, separators: str = ",;") -> list[str]:
+    """``text`` split at the ``separators`` outside brackets (a JSON list's commas stay)."""
     parts, depth, cur = [], 0, []
     for ch in text:
         depth += (ch == "[") - (ch == "]")
-        if ch in ",;" and depth == 0:
+        if ch in separators and depth == 0:
             parts.append("".join(cur))
             cur = []
         else:
@@ -219,6 +219,31 @@ def _spec_value(text: str) -> float | list:
     if not isinstance(value, list) or not numbers(value):
         raise ValueError(text)
     return value
+
+
+def split_specs(text: str | None) -> list[str]:
+    """A comma-separated list of effect specs as typed on the command line -> one spec each.
+
+    ``"rail_profile,friction_wedge:mu_w=0.1,c_s=1e4"`` -> ``["rail_profile",
+    "friction_wedge:mu_w=0.1,c_s=1e4"]``: an item ``key=value`` (one ``=``, no ``:``) is a
+    further parameter of the effect before it, so the specs the diagnosis prints can be pasted
+    as they are. ``name=k=v`` (the older form) starts an effect, as ``name`` and
+    ``name:k=v`` do."""
+    out: list[str] = []
+    for item in (s.strip() for s in _split_top(text or "", ",")):
+        if not item:
+            continue
+        if out and ":" not in item and item.count("=") == 1 and (
+                ":" in out[-1] or out[-1].count("=") >= 2):
+            out[-1] += "," + item  # k=v continues the previous effect's parameters
+        elif out and ":" not in item and item.count("=") == 1:
+            raise TrackstiffError(f"effect parameter {item!r} follows {out[-1]!r}, which "
+                                  f"takes none so far: write {out[-1]}:{item}")
+        elif not out and ":" not in item and item.count("=") == 1:
+            raise TrackstiffError(f"effect {item!r}: expected name or name:key=value,...")
+        else:
+            out.append(item)
+    return out
 
 
 def make_effects(specs: list[str] | tuple[str, ...], modules: tuple[str, ...] = ()) -> list[Effect]:

@@ -5,11 +5,24 @@ finite-difference solves, the vehicle model integrated by scipy's DOP853); this 
 imports ``pipeline.stiffness`` (the fitted inversion tables it is used to test),
 ``pipeline.vehicle.integrate`` (the fast vehicle integrator), ``pipeline.vehicle.laws`` or
 ``pipeline.effects``. See docs/synth.md.
+
+The names below load their modules on first use, so that ``pipeline.synth.hidden`` (what the
+command line checks ``--hidden`` with) is imported without scipy and the generator.
 """
 
-from pipeline.synth.generate import default_survey_id, synth_survey
-from pipeline.synth.hidden import ALL_EFFECTS, HIDDEN_EFFECTS, OUTSIDE_EFFECTS, parse_hidden
-from pipeline.synth.loads import wheel_load_history
+from __future__ import annotations
 
-__all__ = ["ALL_EFFECTS", "HIDDEN_EFFECTS", "OUTSIDE_EFFECTS", "default_survey_id",
-           "parse_hidden", "synth_survey", "wheel_load_history"]
+import importlib
+from typing import Any
+
+_WHERE = {"ALL_EFFECTS": "hidden", "HIDDEN_EFFECTS": "hidden", "OUTSIDE_EFFECTS": "hidden",
+          "parse_hidden": "hidden", "default_survey_id": "generate",
+          "synth_survey": "generate", "wheel_load_history": "loads"}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'pipeline.synth' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"pipeline.synth.{_WHERE[name]}"), name)

@@ -104,15 +104,25 @@ PARAMS: dict[str, dict[str, tuple]] = {
     },
 }
 INTEGER_PARAMS = {"count", "flat_wheel"}
-# other spellings accepted on input (the pipeline's --effects names)
-ALIASES = {"y_c_mm": "y_c", "g_mm": "g"}
+
+
+# The effects catalogue's parameter names (``trackstiff run --effects``) -> the generator's, so
+# one spec works in both places: ``cubic_foundation:y_c_mm=4`` is ``y_c = 4`` here.
+CATALOGUE_NAMES: dict[str, dict[str, str]] = {
+    "cubic_foundation": {"y_c_mm": "y_c"},
+    "void": {"g_mm": "g"},
+}
 
 
 def parse_hidden(spec: str) -> tuple[str, dict]:
-    """``"EFFECT"``, ``"EFFECT:k=v,k=v"`` or ``"EFFECT=k=v,k=v"`` -> ``(effect, {k: float})``.
+    """``"EFFECT"``, ``"EFFECT:k=v,k=v"`` (the ``--effects`` syntax) or ``"EFFECT=k=v,k=v"``
+    -> ``(effect, {k: float})``, parameter names as in ``PARAMS`` (the catalogue's names of
+    ``CATALOGUE_NAMES`` are accepted for them).
 
     >>> parse_hidden("void:g=1.5,alpha=0.3")
     ('void', {'g': 1.5, 'alpha': 0.3})
+    >>> parse_hidden("cubic_foundation:y_c_mm=4")
+    ('cubic_foundation', {'y_c': 4.0})
     """
     spec = spec.strip()
     cut = min((i for i in (spec.find(":"), spec.find("=")) if i >= 0), default=len(spec))
@@ -120,11 +130,12 @@ def parse_hidden(spec: str) -> tuple[str, dict]:
     if name not in ALL_EFFECTS:
         raise ValueError(f"unknown hidden effect {name!r} (one of {', '.join(ALL_EFFECTS)})")
     params: dict = {}
+    alias = CATALOGUE_NAMES.get(name, {})
     for item in filter(None, (p.strip() for p in rest.split(","))):
         key, eq, value = item.partition("=")
         if not eq:
             raise ValueError(f"hidden effect parameter {item!r} is not key=value")
-        key = ALIASES.get(key.strip(), key.strip())
+        key = alias.get(key.strip(), key.strip())
         try:
             params[key] = float(value)
         except ValueError:
@@ -139,7 +150,8 @@ def check_params(name: str, params: dict) -> None:
     spec = PARAMS[name]
     for key, value in params.items():
         if key not in spec:
-            allowed = ", ".join(spec) or "none"
+            also = {v: k for k, v in CATALOGUE_NAMES.get(name, {}).items()}
+            allowed = ", ".join(f"{k} (or {also[k]})" if k in also else k for k in spec) or "none"
             raise ValueError(f"{name} has no parameter {key!r} (allowed: {allowed})")
         unit, lo, hi, _ = spec[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
@@ -157,7 +169,8 @@ def resolve_params(name: str | None, given: dict | None, rng: np.random.Generato
         return {}
     if name not in ALL_EFFECTS:
         raise ValueError(f"unknown hidden effect {name!r} (one of {', '.join(ALL_EFFECTS)})")
-    params = {ALIASES.get(k, k): v for k, v in (given or {}).items()}
+    alias = CATALOGUE_NAMES.get(name, {})
+    params = {alias.get(k, k): v for k, v in (given or {}).items()}
     check_params(name, params)
     for key, (_, _, _, draw) in PARAMS[name].items():
         if key not in params and draw is not None:
