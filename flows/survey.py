@@ -17,11 +17,13 @@ from prefect import flow, get_run_logger, task
 from prefect.states import Failed
 
 from flows.runners import task_runner_from_settings
-from pipeline import chain
+from pipeline import chain, fsio
 from pipeline.errors import TrackstiffError
+from pipeline.gc import prune_work
+from pipeline.locks import survey_lock
 from pipeline.simulate import CASES
 from pipeline.survey import content_sha256, open_survey
-from pipeline.warehouse import ensure_catalogue, publish, published_key
+from pipeline.warehouse import WORK, ensure_catalogue, publish, published_key
 
 
 def _step_cache_key(context: Any, parameters: dict[str, Any]) -> str | None:
@@ -110,6 +112,7 @@ def publish_task(warehouse: str, staged: dict) -> str:
         warehouse, staged["survey_id"], staged["line_id"],
         staged["tables"], key=staged["key"],
         content_sha256=staged["content_sha256"], source_dir=staged["source_dir"],
+        options=staged.get("options"),
     )
 
 
@@ -152,33 +155,51 @@ def process_survey(
         if not force and published_key(Path(warehouse), sid) == key:
             logger.info("%s: unchanged since its last publication, skipped", sid)
             return {"survey_id": sid, "status": "skipped", "key": key}
-        work = str(Path(warehouse).resolve() / "_work" / sid / key[:16])
-        Path(work).mkdir(parents=True, exist_ok=True)
-        opts = options.as_dict()
-        _check(ingest_task(survey_dir, work, key, return_state=True))
-        logger.info("%s: ingested", sid)
-        align = _check(align_task(survey_dir, work, key, return_state=True))
-        logger.info("%s: aligned (%s)", sid, "; ".join(align["notes"]) or "tags consistent")
-        _check(invert_task(survey_dir, work, key, opts, return_state=True))
-        if simulate:
-            prep = _check(simulate_prepare_task(survey_dir, work, key, opts, return_state=True))
-            futures = [simulate_batch_task.submit(survey_dir, work, key, opts, case, i)
-                       for case in CASES for i in range(len(prep["batches"]))]
-            for future in futures:
-                future.wait()
-                _check(future.state)
-            logger.info("%s: simulated %.1f km x 2 cases in %d batches", sid, prep["km"],
-                        len(futures))
-        cmp = _check(compare_task(survey_dir, work, key, opts, return_state=True))
-        if cmp["rmse"]:
-            logger.info("%s: compared %d channels (RMSE %s)", sid, len(cmp["rmse"]),
-                        ", ".join(f"{k} {v:.3g}" for k, v in list(cmp["rmse"].items())[:4]))
-        found = _check(anomalies_task(survey_dir, work, key, opts, return_state=True))
-        logger.info("%s: anomalies %s", sid, found["counts"] or "none")
-        staged = _check(assemble_task(survey_dir, work, key, opts, return_state=True))
-        pub = _check(publish_task(warehouse, staged, return_state=True))
-        logger.info("%s: published as %s", sid, pub)
-        return {"survey_id": sid, "status": "published", "key": key, "publication": pub}
+        root = Path(warehouse).resolve()
+        with survey_lock(root, sid, on_wait=lambda: logger.info(
+                "%s: another run of this survey is under way; waiting for it", sid)):
+            return _process_locked(survey_dir, str(root), sid, key, options, force, simulate)
     except (_FlowStopError, TrackstiffError) as exc:
         logger.error(str(exc))
         return Failed(message=str(exc))
+
+
+def _process_locked(survey_dir: str, warehouse: str, sid: str, key: str,
+                    options: chain.ChainOptions, force: bool, simulate: bool) -> dict:
+    """The survey's chain, its lock held: nobody else writes its work folders meanwhile."""
+    logger = get_run_logger()
+    if not force and published_key(Path(warehouse), sid) == key:  # the run we waited for
+        logger.info("%s: published meanwhile by another run, skipped", sid)
+        return {"survey_id": sid, "status": "skipped", "key": key}
+    work_root = Path(warehouse) / WORK / sid
+    work = str(work_root / key[:16])
+    if force:  # recompute from the raw inputs: nothing of the cache is trusted
+        fsio.rmtree(Path(work))
+    fsio.remove_tmp(work_root)  # a killed run's leftovers (we hold the survey's lock)
+    Path(work).mkdir(parents=True, exist_ok=True)
+    opts = options.as_dict()
+    _check(ingest_task(survey_dir, work, key, return_state=True))
+    logger.info("%s: ingested", sid)
+    align = _check(align_task(survey_dir, work, key, return_state=True))
+    logger.info("%s: aligned (%s)", sid, "; ".join(align["notes"]) or "tags consistent")
+    _check(invert_task(survey_dir, work, key, opts, return_state=True))
+    if simulate:
+        prep = _check(simulate_prepare_task(survey_dir, work, key, opts, return_state=True))
+        futures = [simulate_batch_task.submit(survey_dir, work, key, opts, case, i)
+                   for case in CASES for i in range(len(prep["batches"]))]
+        for future in futures:
+            future.wait()
+            _check(future.state)
+        logger.info("%s: simulated %.1f km x 2 cases in %d batches", sid, prep["km"],
+                    len(futures))
+    cmp = _check(compare_task(survey_dir, work, key, opts, return_state=True))
+    if cmp["rmse"]:
+        logger.info("%s: compared %d channels (RMSE %s)", sid, len(cmp["rmse"]),
+                    ", ".join(f"{k} {v:.3g}" for k, v in list(cmp["rmse"].items())[:4]))
+    found = _check(anomalies_task(survey_dir, work, key, opts, return_state=True))
+    logger.info("%s: anomalies %s", sid, found["counts"] or "none")
+    staged = _check(assemble_task(survey_dir, work, key, opts, return_state=True))
+    pub = _check(publish_task(warehouse, staged, return_state=True))
+    logger.info("%s: published as %s", sid, pub)
+    prune_work(Path(warehouse), sid, key)  # _work keeps this publication's folder only
+    return {"survey_id": sid, "status": "published", "key": key, "publication": pub}

@@ -25,7 +25,7 @@ import numpy as np
 import polars as pl
 
 import pipeline
-from pipeline import align
+from pipeline import align, fsio
 from pipeline.effects import make_effects
 from pipeline.errors import SurveyError
 from pipeline.ingest import ingest_csv
@@ -100,21 +100,17 @@ def _file_keys(folder: SurveyFolder) -> dict[str, tuple[Path, str]]:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    path.write_text(json.dumps(obj, indent=1, default=str))
+    """A step's summary (its marker: the flow's cache trusts a step whose summary exists), as
+    a new file, so that a killed step never leaves a torn one."""
+    fsio.write_json(path, obj)
 
 
 @contextlib.contextmanager
 def _new_file(path: Path) -> Iterator[Path]:
-    """Write ``path`` as a new file: yield a temporary name, rename it over ``path`` when the
-    block ends without error. A published table is a hard link to a work folder's file, so
-    writing the old file in place would change the warehouse under its readers; a new inode
-    leaves the published one as it was."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
+    """Write ``path`` as a new file (``pipeline.fsio.new_file``): a killed writer leaves the
+    old file or none, never a torn one."""
+    with fsio.new_file(path) as tmp:
         yield tmp
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------ ingest
@@ -354,8 +350,8 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
     ]
     run = _AlignRun(fit, cfg.sign, cfg.sensor.distance_m,
                     cfg.sign * (vehicle.axle_spacing_m / 2 + vehicle.l_c))
-    _map_batches(_validated_path(work, "deflection"), work / "aligned" / "deflection.parquet",
-                 run)
+    with _new_file(work / "aligned" / "deflection.parquet") as tmp:
+        _map_batches(_validated_path(work, "deflection"), tmp, run)
     if run.s0_sensor is None:
         raise SurveyError(folder.rel(folder.files["deflection"]), "no valid rows")
     offset = None
@@ -365,11 +361,13 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
     for pass_run in folder.validation + folder.passes:
         prefix, _, run_tags, run_fit = _run_fit(folder, work, pass_run, run_ref)
         tag_tables.append(_tag_rows(prefix, run_tags, run_fit))
-    pl.concat(tag_tables, how="diagonal_relaxed").write_parquet(work / "aligned" / "tags.parquet")
-    pl.DataFrame(
-        misread, schema={"file": pl.String, "row": pl.Int64, "column": pl.String,
-                         "reason": pl.String, "raw": pl.String}
-    ).write_parquet(work / "rejected" / "_misread_tags.parquet")
+    with _new_file(work / "aligned" / "tags.parquet") as tmp:
+        pl.concat(tag_tables, how="diagonal_relaxed").write_parquet(tmp)
+    with _new_file(work / "rejected" / "_misread_tags.parquet") as tmp:
+        pl.DataFrame(
+            misread, schema={"file": pl.String, "row": pl.Int64, "column": pl.String,
+                             "reason": pl.String, "raw": pl.String}
+        ).write_parquet(tmp)
     summary = {
         "tags_used": int(np.sum(fit.status == "used")),
         "tags_misread": int(np.sum(fit.status == "misread")),
@@ -479,9 +477,10 @@ def _align_geometry(folder, work, run: _AlignRun, vehicle) -> dict:
             milepost_geometry=pl.col("milepost"), milepost=pl.col("milepost") - shift_mi,
             **ids)))
     if "features" in folder.files:
-        _validated(work, "features").with_columns(
-            pl.col("milepost_start") - shift_mi, pl.col("milepost_end") - shift_mi
-        ).write_parquet(work / "aligned" / "features.parquet")
+        with _new_file(work / "aligned" / "features.parquet") as tmp:
+            _validated(work, "features").with_columns(
+                pl.col("milepost_start") - shift_mi, pl.col("milepost_end") - shift_mi
+            ).write_parquet(tmp)
     if result is None:
         return {"offset_m": None, "corr": None, "sd_m": None, "quality": "none",
                 "note": "no yaw_rate_dps in the deflection log: geometry not aligned"}
@@ -1120,11 +1119,16 @@ def compare_history(work: Path, survey_id: str, line_id: str) -> list[dict]:
     """``model_runs`` rows of every compare made of this survey in this warehouse: each set
     of options has its own work folder beside ``work`` (``<warehouse>/_work/<survey>/<key>``),
     so the rows of earlier effect sets stay published (the report's error staircase)."""
-    rows = []
-    for path in sorted(work.parent.glob("*/compare.json")):
+    rows, seen = [], set()
+    # the folders pruned after a publication left their summaries in history/ (pipeline.gc)
+    for path in [*sorted(work.parent.glob("*/compare.json")),
+                 *sorted(work.parent.glob("history/*.json"))]:
         c = json.loads(path.read_text())
         if not c.get("model_run_id", "").startswith(f"{survey_id}-") or not c["rmse"]:
             continue  # another survey's, or nothing measured to compare with
+        if c["model_run_id"] in seen:
+            continue
+        seen.add(c["model_run_id"])
         rows.append({
             "model_run_id": c["model_run_id"], "survey_id": survey_id, "line_id": line_id,
             "kind": "compare", "processing_key": c["processing_key"],
@@ -1164,9 +1168,8 @@ def anomalies_step(survey_dir: str | Path, work_dir: str | Path, options: ChainO
         parts.append(load_anomalies([p for p in pair if p.exists()], features, thresholds,
                                     model_run_id=sim_id))
     found = wh.ANOMALIES.conform(pl.concat(parts)).sort("milepost_start")
-    out = work / "derived" / "anomalies.parquet"
-    found.write_parquet(out.with_suffix(".tmp"))
-    out.with_suffix(".tmp").replace(out)  # a new file: a published hard link keeps the old
+    with _new_file(work / "derived" / "anomalies.parquet") as tmp:
+        found.write_parquet(tmp)
     summary = {"counts": dict(found.group_by("kind").len().iter_rows())}
     _write_json(work / "anomalies.json", summary)
     return summary
@@ -1254,7 +1257,7 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
         paths[name] = str(path)
     return {"tables": paths, "key": inv["key"], "content_sha256": ing["content_sha256"],
             "survey_id": cfg.survey_id, "line_id": cfg.line_id,
-            "source_dir": str(folder.root.resolve())}
+            "source_dir": str(folder.root.resolve()), "options": options.as_dict()}
 
 
 @dataclass
@@ -1285,6 +1288,7 @@ class SurveyChain:
             warehouse, staged["survey_id"], staged["line_id"],
             staged["tables"], key=staged["key"],
             content_sha256=staged["content_sha256"], source_dir=staged["source_dir"],
+            options=staged["options"],
         )
         return staged
 

@@ -1,23 +1,35 @@
-"""The published warehouse: Parquet datasets plus a DuckDB catalogue of views.
+"""The published warehouse: immutable Parquet files, one commit point per publication.
 
-Layout (``W`` the warehouse folder)::
+Layout (``W`` the warehouse folder; docs/reliability.md has the why)::
 
-    W/trackstiff.duckdb                      views over the current publication of every survey
-    W/manifest.json                          which files make up each survey's publication
-    W/data/<table>/line_id=<L>/survey_id=<S>/<publication>.parquet
+    W/current -> _gen/<G>             the commit point: one symlink, swapped by one rename
+    W/trackstiff.duckdb -> current/trackstiff.duckdb     (fixed symlinks, for readers)
+    W/manifest.json     -> current/manifest.json
+    W/_gen/<G>/trackstiff.duckdb      DuckDB views over the current publication of every survey
+    W/_gen/<G>/manifest.json          every published file with its SHA-256 and size
+    W/_gen/<G>/.backup/               copies of both (what verify --repair restores them from)
+    W/_store/<survey>/<publication>/<table>[-NNNN].parquet     the files, never changed
+    W/data/<table>/line_id=<L>/survey_id=<S>/<publication>[-NNNN].parquet
+                                      symlinks to the current files only, for other tools
+    W/_work/<survey>/<key>/           the mutable cache of the chain's steps (pipeline.gc)
 
-Publishing a survey is atomic for readers: its new files are written under new names, then the
-manifest and then the catalogue are replaced with ``os.replace``. A reader that opened the
-catalogue before sees the previous publication whole (its files are kept for one more
-publication); one that opens it after sees the new one whole. Writers serialise on a lock file.
-Re-publishing a survey replaces its rows; it never duplicates them.
+Publishing a survey copies its staged files into a new ``_store`` folder (hashing the bytes
+written; never a link into ``_work``), writes a new generation (catalogue and manifest, each
+with a backup, all fsynced), then swaps ``current`` to it with one ``os.replace``: readers see
+the old generation or the new one whole, and the manifest and the catalogue can never
+disagree. The publication it replaces is kept as a snapshot, for readers holding the old
+catalogue, for ``TRACKSTIFF_SNAPSHOT_HOURS`` (24) hours and at most ``TRACKSTIFF_SNAPSHOTS``
+(3) per survey. Views name files relative to the warehouse through the catalogue's macro
+``trackstiff_path``, so the folder can be copied or moved: :func:`connect_readonly` sets the
+DuckDB variable ``trackstiff_root`` to where it is now. Writers serialise on ``W/.lock``;
+the first thing a writer does is remove what a killed writer left (:func:`recover`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import datetime as dt
-import fcntl
 import json
 import os
 import shutil
@@ -27,12 +39,29 @@ from pathlib import Path
 
 import duckdb
 
+from pipeline import fsio
 from pipeline.errors import TrackstiffError
+from pipeline.faults import point
+from pipeline.locks import writer_lock
 from schemas import Table
 from schemas.warehouse import WAREHOUSE_TABLES
 
+FORMAT = 2
 CATALOGUE = "trackstiff.duckdb"
 MANIFEST = "manifest.json"
+CURRENT = "current"
+GENERATIONS = "_gen"
+STORE = "_store"
+MIRROR = "data"
+WORK = "_work"
+BACKUP = ".backup"
+ROOT_VARIABLE = "trackstiff_root"
+PATH_MACRO = "trackstiff_path"
+SNAPSHOT_HOURS = 24.0
+SNAPSHOTS_PER_SURVEY = 3
+
+__all__ = ["CATALOGUE", "MANIFEST", "connect_readonly", "default_warehouse", "ensure_catalogue",
+           "publish", "published_key", "read_manifest", "writer_lock"]
 
 
 def default_warehouse() -> Path:
@@ -40,40 +69,125 @@ def default_warehouse() -> Path:
     return Path(os.environ.get("TRACKSTIFF_WAREHOUSE", "warehouse"))
 
 
-@contextlib.contextmanager
-def writer_lock(warehouse: Path) -> Iterator[None]:
-    """Exclusive lock for writers (readers never take it)."""
-    warehouse.mkdir(parents=True, exist_ok=True)
-    with open(warehouse / ".lock", "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+def snapshot_policy() -> tuple[float, int]:
+    """(hours a replaced publication is kept, at most this many per survey)."""
+    hours = float(os.environ.get("TRACKSTIFF_SNAPSHOT_HOURS", SNAPSHOT_HOURS))
+    return hours, int(os.environ.get("TRACKSTIFF_SNAPSHOTS", SNAPSHOTS_PER_SURVEY))
 
 
-def read_manifest(warehouse: Path) -> dict:
-    """The current manifest: ``{"surveys": {survey_id: entry}}`` (empty if none yet)."""
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+# ------------------------------------------------------------------------------ manifest
+
+
+def empty_manifest() -> dict:
+    return {"format": FORMAT, "sequence": 0, "generation": None, "surveys": {}, "retired": []}
+
+
+def _canonical(manifest: dict) -> bytes:
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return json.dumps(body, indent=1, sort_keys=True, default=str).encode()
+
+
+def manifest_bytes(manifest: dict) -> bytes:
+    """The manifest file's bytes: canonical JSON carrying the SHA-256 of the rest of itself."""
+    import hashlib
+
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    body["manifest_sha256"] = hashlib.sha256(_canonical(body)).hexdigest()
+    return json.dumps(body, indent=1, sort_keys=True, default=str).encode() + b"\n"
+
+
+def parse_manifest(path: Path) -> dict | None:
+    """The manifest in ``path``, or None if it is missing, unreadable or fails its checksum."""
+    import hashlib
+
+    try:
+        m = json.loads(Path(path).read_bytes())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        return None
+    if hashlib.sha256(_canonical(m)).hexdigest() != m.get("manifest_sha256"):
+        return None
+    return m
+
+
+def current_dir(warehouse: Path) -> Path | None:
+    """The current generation's folder, or None before the first commit."""
+    link = Path(warehouse) / CURRENT
+    if not link.is_symlink() and not link.is_dir():
+        return None
+    gdir = Path(os.path.realpath(link))
+    if not gdir.is_dir():  # never guess: an empty manifest here would unpublish every survey
+        raise TrackstiffError(f"{link}: its generation {os.readlink(link)} is missing; run "
+                              "`trackstiff verify --repair`")
+    return gdir
+
+
+def _legacy(warehouse: Path) -> dict | None:
+    """A warehouse written before generations (format 1): its manifest, else None."""
     path = Path(warehouse) / MANIFEST
-    if not path.exists():
-        return {"surveys": {}, "previous_files": []}
-    with open(path) as fh:
-        return json.load(fh)
+    if current_dir(warehouse) is not None or path.is_symlink() or not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError:
+        raise TrackstiffError(f"{path}: not a readable manifest") from None
 
 
-def _write_json_atomic(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True, default=str)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+def read_manifest(warehouse: str | Path) -> dict:
+    """The current manifest: ``{"surveys": {survey_id: entry}, "retired": [...], ...}``; empty
+    if nothing is published yet. A manifest failing its checksum is read from its backup."""
+    warehouse = Path(warehouse)
+    gdir = current_dir(warehouse)
+    if gdir is None:
+        old = _legacy(warehouse)
+        return _from_legacy(old) if old is not None else empty_manifest()
+    for path in (gdir / MANIFEST, gdir / BACKUP / MANIFEST):
+        m = parse_manifest(path)
+        if m is not None:
+            return m
+    raise TrackstiffError(f"{gdir / MANIFEST}: damaged, and so is its backup; "
+                          "run `trackstiff verify --repair`")
+
+
+def _from_legacy(old: dict) -> dict:
+    """A format-1 manifest in this format's shape (files without checksums)."""
+    m = empty_manifest()
+    for sid, entry in old.get("surveys", {}).items():
+        files = {name: [{"path": p} for p in ([v] if isinstance(v, str) else v)]
+                 for name, v in entry["files"].items()}
+        m["surveys"][sid] = {**entry, "files": files}
+    return m
 
 
 def published_key(warehouse: Path, survey_id: str) -> str | None:
     """The processing key of a survey's current publication, or None if unpublished."""
     entry = read_manifest(warehouse)["surveys"].get(survey_id)
     return entry.get("key") if entry else None
+
+
+def entry_files(entry: dict) -> Iterator[dict]:
+    """Every file record (``path``, ``sha256``, ``bytes``, ``table``, ``source``) of an entry."""
+    for name, parts in entry["files"].items():
+        for f in parts:
+            yield {"table": name, **f}
+
+
+def all_files(manifest: dict) -> dict[str, dict]:
+    """Relative path -> file record, of the current publications and the kept snapshots."""
+    out = {}
+    for entry in [*manifest["surveys"].values(), *manifest["retired"]]:
+        for f in entry_files(entry):
+            out[f["path"]] = {**f, "survey_id": entry["survey_id"],
+                              "publication": entry["publication"]}
+    return out
+
+
+# ------------------------------------------------------------------------------ publish
 
 
 def publish(
@@ -86,109 +200,288 @@ def publish(
     content_sha256: str,
     source_dir: str,
     extra_tables: dict[str, Table] | None = None,
+    options: dict | None = None,
 ) -> str:
     """Publish one survey's tables (``name -> staged Parquet file or list of parts``) atomically.
 
     Every table the survey had before and not given now is emptied for it. ``key`` identifies
-    the processing (content hash plus options); returns the publication id.
+    the processing (content hash plus options); ``options`` (the chain's) let ``verify
+    --repair`` rebuild the survey from its raw inputs. Returns the publication id.
     """
+    import pyarrow.parquet as pq
+
     warehouse = Path(warehouse).resolve()
     known = dict(WAREHOUSE_TABLES, **(extra_tables or {}))
     for name in tables:
         if name not in known:
             raise TrackstiffError(f"unknown warehouse table {name!r}")
-    pub = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
+    pub = _now().strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
     with writer_lock(warehouse):
-        manifest = read_manifest(warehouse)
-        files: dict[str, list[str]] = {}
+        manifest = open_for_write(warehouse)
+        folder = warehouse / STORE / survey_id / pub
+        folder.mkdir(parents=True)
+        plan: list[tuple[str, Path, str]] = []  # (table, staged file, path in the store)
         for name, staged in tables.items():
-            dest_dir = warehouse / "data" / name / f"line_id={line_id}" / f"survey_id={survey_id}"
-            dest_dir.mkdir(parents=True, exist_ok=True)
             parts = [staged] if isinstance(staged, (str, Path)) else list(staged)
-            files[name] = []
             for i, part in enumerate(parts):
+                part = Path(part)
+                try:  # a torn work file (its writer killed) is never published
+                    pq.read_metadata(part)
+                except (OSError, ValueError) as exc:
+                    raise TrackstiffError(f"{part}: not a whole Parquet file ({exc}); "
+                                          "re-run with --force") from None
                 suffix = "" if len(parts) == 1 else f"-{i:04d}"
-                dest = dest_dir / f"{pub}{suffix}.parquet"
-                _place(Path(part), dest)
-                files[name].append(str(dest.relative_to(warehouse)))
-        old = manifest["surveys"].get(survey_id)
-        old_files = _all_files(old) if old else []
-        manifest["surveys"][survey_id] = {
-            "survey_id": survey_id,
-            "line_id": line_id,
-            "publication": pub,
-            "key": key,
-            "content_sha256": content_sha256,
-            "source_dir": source_dir,
-            "files": files,
-            "published_at": dt.datetime.now(dt.UTC).isoformat(),
+                plan.append((name, part, f"{STORE}/{survey_id}/{pub}/{name}{suffix}.parquet"))
+        sums = fsio.copy_many([(part, warehouse / rel) for _, part, rel in plan])
+        files: dict[str, list[dict]] = {name: [] for name in tables}
+        for (name, part, rel), (sha, size) in zip(plan, sums, strict=True):
+            files[name].append({"path": rel, "sha256": sha, "bytes": size,
+                                "source": _relative(part, warehouse)})
+        for d in (folder.parent, folder.parent.parent):
+            fsio.fsync_dir(d)
+        new = copy.deepcopy(manifest)
+        old = new["surveys"].get(survey_id)
+        if old is not None:
+            new["retired"].append({**old, "retired_at": _now().isoformat()})
+        new["surveys"][survey_id] = {
+            "survey_id": survey_id, "line_id": line_id, "publication": pub, "key": key,
+            "content_sha256": content_sha256, "source_dir": source_dir, "options": options,
+            "files": files, "published_at": _now().isoformat(),
         }
-        doomed = manifest.get("previous_files", [])
-        manifest["previous_files"] = old_files  # kept for readers holding the old catalogue
-        _write_json_atomic(warehouse / MANIFEST, manifest)
-        build_catalogue(warehouse, manifest, known)
-        current = {f for e in manifest["surveys"].values() for f in _all_files(e)}
-        for rel in doomed:
-            if rel not in current and rel not in old_files:
-                with contextlib.suppress(FileNotFoundError):
-                    (warehouse / rel).unlink()
+        new["retired"] = retain(new["retired"])
+        commit(warehouse, new, known)
     return pub
 
 
-def _all_files(entry: dict) -> list[str]:
-    """Every file of a manifest entry (a table maps to one path or a list of parts)."""
-    out: list[str] = []
-    for value in entry["files"].values():
-        out.extend([value] if isinstance(value, str) else value)
+def _relative(path: Path, warehouse: Path) -> str:
+    """``path`` relative to the warehouse when inside it (so a moved warehouse still finds it)."""
+    path = Path(path).resolve()
+    return path.relative_to(warehouse).as_posix() if path.is_relative_to(warehouse) else str(path)
+
+
+def retain(retired: list[dict], now: dt.datetime | None = None, *,
+           hours: float | None = None) -> list[dict]:
+    """The replaced publications still kept: younger than the snapshot hours (``hours``
+    overrides the policy), and the newest few per survey (:func:`snapshot_policy`)."""
+    policy_hours, per_survey = snapshot_policy()
+    hours = policy_hours if hours is None else hours
+    now = now or _now()
+    kept, count = [], {}
+    for r in sorted(retired, key=lambda r: r["retired_at"], reverse=True):
+        age_h = (now - dt.datetime.fromisoformat(r["retired_at"])).total_seconds() / 3600
+        count[r["survey_id"]] = count.get(r["survey_id"], 0) + 1
+        if age_h < hours and count[r["survey_id"]] <= per_survey:
+            kept.append(r)
+    return sorted(kept, key=lambda r: r["retired_at"])
+
+
+# ------------------------------------------------------------------------------ commit
+
+
+def commit(warehouse: Path, manifest: dict, tables: dict[str, Table] | None = None) -> str:
+    """Write ``manifest`` as a new generation and make it current (the commit point: one
+    rename of the ``current`` symlink); then tidy what it replaced. Returns its name.
+    Caller holds the writer lock."""
+    tables = tables or WAREHOUSE_TABLES
+    seq = int(manifest.get("sequence") or 0) + 1
+    name = f"{seq:06d}-{uuid.uuid4().hex[:8]}"
+    gdir = warehouse / GENERATIONS / name
+    (gdir / BACKUP).mkdir(parents=True)
+    m = {**manifest, "format": FORMAT, "sequence": seq, "generation": name,
+         "previous_generation": manifest.get("generation"), "created_at": _now().isoformat()}
+    build_catalogue(gdir / CATALOGUE, warehouse, m, tables)
+    fsio.fsync_file(gdir / CATALOGUE)
+    m["catalogue_sha256"], m["catalogue_bytes"] = fsio.sha256_file(gdir / CATALOGUE)
+    data = manifest_bytes(m)
+    fsio.write_bytes(gdir / MANIFEST, data, durable=True)
+    fsio.copy_hashed(gdir / CATALOGUE, gdir / BACKUP / CATALOGUE)
+    fsio.write_bytes(gdir / BACKUP / MANIFEST, data, durable=True)
+    fsio.fsync_dir(gdir)
+    fsio.fsync_dir(gdir.parent)
+    fsio.symlink(f"{GENERATIONS}/{name}", warehouse / CURRENT)  # <- the commit
+    fsio.fsync_dir(warehouse)
+    tidy(warehouse, parse_manifest(gdir / MANIFEST) or m)
+    return name
+
+
+def build_catalogue(path: Path, warehouse: Path, manifest: dict,
+                    tables: dict[str, Table]) -> None:
+    """The DuckDB file of views over the manifest's current files (``path``, a new file in a
+    generation not yet committed). Paths go through the macro ``trackstiff_path``: the
+    variable ``trackstiff_root`` if set, else the folder the warehouse was built in."""
+    per_table: dict[str, list[str]] = {name: [] for name in tables}
+    for entry in sorted(manifest["surveys"].values(), key=lambda e: e["survey_id"]):
+        for f in entry_files(entry):
+            per_table.setdefault(f["table"], []).append(f["path"])
+    point("build", path)
+    root = str(warehouse).replace("'", "''")
+    con = duckdb.connect(str(path))
+    try:
+        con.execute(f"SET VARIABLE {ROOT_VARIABLE} = '{root}'")
+        con.execute(f"CREATE MACRO {PATH_MACRO}(p) AS "
+                    f"coalesce(getvariable('{ROOT_VARIABLE}'), '{root}') || '/' || p")
+        for name, table in tables.items():
+            con.execute(table.view_sql(name, per_table.get(name, []), PATH_MACRO))
+    finally:
+        con.close()
+    with contextlib.suppress(FileNotFoundError):
+        Path(f"{path}.wal").unlink()
+
+
+def tidy(warehouse: Path, manifest: dict) -> None:
+    """After a commit: fixed symlinks in place, the ``data/`` mirror equal to the current
+    files, and generations, snapshots and store folders no manifest names removed (the
+    current and the previous generation are kept: a reader may be opening the latter)."""
+    for name in (CATALOGUE, MANIFEST):
+        link = warehouse / name
+        if not (link.is_symlink() and os.readlink(link) == f"{CURRENT}/{name}"):
+            fsio.symlink(f"{CURRENT}/{name}", link)
+    sync_mirror(warehouse, manifest)
+    keep = {manifest.get("generation"), manifest.get("previous_generation")}
+    for gdir in sorted((warehouse / GENERATIONS).glob("*")):
+        if gdir.is_dir() and gdir.name not in keep:
+            fsio.rmtree(gdir)
+    kept = {(e["survey_id"], e["publication"])
+            for e in [*manifest["surveys"].values(), *manifest["retired"]]}
+    for sdir in sorted((warehouse / STORE).glob("*")):
+        for pdir in sorted(p for p in sdir.glob("*") if p.is_dir()):
+            if (sdir.name, pdir.name) not in kept:
+                fsio.rmtree(pdir)
+        if sdir.is_dir() and not any(sdir.iterdir()):
+            sdir.rmdir()
+
+
+def mirror_links(manifest: dict) -> dict[str, str]:
+    """The ``data/`` mirror: link path (relative to the warehouse) -> its target."""
+    out = {}
+    for entry in manifest["surveys"].values():
+        for f in entry_files(entry):
+            stem = Path(f["path"]).name.removeprefix(f["table"])  # "" or "-0003" + .parquet
+            rel = (f"{MIRROR}/{f['table']}/line_id={entry['line_id']}/"
+                   f"survey_id={entry['survey_id']}/{entry['publication']}{stem}")
+            out[rel] = os.path.relpath(f["path"], Path(rel).parent)
     return out
 
 
-def _place(src: Path, dest: Path) -> None:
-    """Put a staged file at its final name: a hard link (no copy) where possible."""
-    tmp = dest.with_suffix(".tmp")
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(src, tmp)
-    except OSError:  # another file system: copy
-        shutil.copyfile(src, tmp)
-    os.replace(tmp, dest)
+def sync_mirror(warehouse: Path, manifest: dict) -> None:
+    """Make ``data/`` hold exactly the links of :func:`mirror_links` (regular files there are
+    not ours: left for verify to report)."""
+    want = mirror_links(manifest)
+    root = warehouse / MIRROR
+    if root.is_dir():
+        for path in sorted(root.rglob("*")):
+            rel = path.relative_to(warehouse).as_posix()
+            if path.is_symlink() and os.readlink(path) != want.get(rel):
+                fsio.remove(path)
+    for rel, target in want.items():
+        link = warehouse / rel
+        if not link.is_symlink():
+            link.parent.mkdir(parents=True, exist_ok=True)
+            fsio.symlink(target, link)
+    if root.is_dir():
+        for d in sorted((p for p in root.rglob("*") if p.is_dir() and not p.is_symlink()),
+                        key=lambda p: len(p.parts), reverse=True):
+            if not any(d.iterdir()):
+                d.rmdir()
 
 
-def build_catalogue(warehouse: Path, manifest: dict, tables: dict[str, Table]) -> None:
-    """Write the DuckDB catalogue of views to a temp file and swap it in."""
-    per_table: dict[str, list[str]] = {name: [] for name in tables}
-    for entry in sorted(manifest["surveys"].values(), key=lambda e: e["survey_id"]):
-        for name, rels in entry["files"].items():
-            for rel in [rels] if isinstance(rels, str) else rels:
-                per_table.setdefault(name, []).append(str(warehouse / rel))
-    tmp = warehouse / f".{CATALOGUE}.{uuid.uuid4().hex}.tmp"
-    con = duckdb.connect(str(tmp))
-    try:
-        for name, table in tables.items():
-            con.execute(table.view_sql(name, per_table.get(name, [])))
-    finally:
-        con.close()
-    os.replace(tmp, warehouse / CATALOGUE)
-    wal = tmp.with_name(tmp.name + ".wal")
-    with contextlib.suppress(FileNotFoundError):
-        wal.unlink()
+# ------------------------------------------------------------------------------ recovery
+
+
+def open_for_write(warehouse: Path) -> dict:
+    """A writer's first step, under the writer lock: convert a format-1 warehouse, remove what
+    a killed writer left (temporary files, an uncommitted generation, store folders no
+    manifest names), and return the current manifest."""
+    old = _legacy(warehouse)
+    if old is not None:
+        return _migrate(warehouse, old)
+    recover(warehouse)
+    m = read_manifest(warehouse)
+    if current_dir(warehouse) is not None:
+        tidy(warehouse, m)
+    return m
+
+
+def recover(warehouse: Path) -> list[Path]:
+    """Remove a killed writer's temporary files from the warehouse (not ``_work``, whose
+    folders have their own locks). Returns what was removed."""
+    found = fsio.remove_tmp(warehouse, skip=(WORK,))
+    return found
+
+
+def _migrate(warehouse: Path, old: dict) -> dict:
+    """Convert a format-1 warehouse (hard links into ``_work``, absolute paths): copy every
+    current file into the store, commit a first generation, then remove the old files."""
+    recover(warehouse)
+    m = empty_manifest()
+    doomed = list(old.get("previous_files", []))
+    for sid, entry in old.get("surveys", {}).items():
+        files = {}
+        for name, value in entry["files"].items():
+            parts = [value] if isinstance(value, str) else value
+            files[name] = []
+            for i, rel in enumerate(parts):
+                doomed.append(rel)
+                new = f"{STORE}/{sid}/{entry['publication']}/{name}" \
+                      f"{'' if len(parts) == 1 else f'-{i:04d}'}.parquet"
+                (warehouse / new).parent.mkdir(parents=True, exist_ok=True)
+                sha, size = fsio.copy_hashed(warehouse / rel, warehouse / new)
+                files[name].append({"path": new, "sha256": sha, "bytes": size, "source": None})
+        m["surveys"][sid] = {**entry, "files": files, "options": None}
+    commit(warehouse, m)
+    for rel in doomed:  # the old hard links (the mirror's symlinks took some of their names)
+        path = warehouse / rel
+        if not Path(rel).is_absolute() and path.is_file() and not path.is_symlink():
+            fsio.remove(path)
+    sync_mirror(warehouse, m)
+    return read_manifest(warehouse)
 
 
 def ensure_catalogue(warehouse: str | Path, extra_tables: dict[str, Table] | None = None) -> Path:
-    """Create an empty warehouse (all views, no rows) if there is none yet."""
+    """Create an empty warehouse (all views, no rows) if there is none yet, convert an old
+    one; returns the catalogue's path."""
     warehouse = Path(warehouse).resolve()
-    path = warehouse / CATALOGUE
-    if not path.exists():
+    if current_dir(warehouse) is None:
         with writer_lock(warehouse):
-            if not path.exists():
-                known = dict(WAREHOUSE_TABLES, **(extra_tables or {}))
-                build_catalogue(warehouse, read_manifest(warehouse), known)
-    return path
+            m = open_for_write(warehouse)
+            if current_dir(warehouse) is None:
+                commit(warehouse, m, dict(WAREHOUSE_TABLES, **(extra_tables or {})))
+    return warehouse / CATALOGUE
+
+
+# ------------------------------------------------------------------------------ readers
+
+
+def catalogue_path(warehouse: str | Path) -> Path:
+    """The current generation's catalogue file (resolved: a reader keeps its generation)."""
+    warehouse = Path(warehouse).resolve()
+    gdir = current_dir(warehouse)
+    if gdir is None:
+        legacy = warehouse / CATALOGUE
+        if legacy.is_file():
+            return legacy
+        raise TrackstiffError(f"{warehouse}: no warehouse here (run `trackstiff run` or `demo` "
+                              "first)")
+    return gdir / CATALOGUE
 
 
 def connect_readonly(warehouse: str | Path) -> duckdb.DuckDBPyConnection:
-    """A read-only connection to the catalogue (never blocks or sees a half publication)."""
-    path = Path(warehouse).resolve() / CATALOGUE
-    if not path.exists():
-        raise TrackstiffError(f"{path}: no warehouse here (run `trackstiff run` or `demo` first)")
-    return duckdb.connect(str(path), read_only=True)
+    """A read-only connection to the current catalogue (never blocks, never sees half a
+    publication), its views reading the warehouse where it is now."""
+    warehouse = Path(warehouse).resolve()
+    for attempt in range(3):  # the generation may be replaced twice while we open it
+        path = catalogue_path(warehouse)
+        try:
+            con = duckdb.connect(str(path), read_only=True)
+        except duckdb.IOException:
+            if attempt == 2 or path.exists():
+                raise
+            continue
+        con.execute(f"SET VARIABLE {ROOT_VARIABLE} = $1", [str(warehouse)])
+        return con
+    raise AssertionError("unreachable")
+
+
+def copy_warehouse(src: Path, dst: Path) -> None:
+    """``cp -r``: copy a warehouse folder (its symlinks as symlinks), e.g. for a test."""
+    shutil.copytree(src, dst, symlinks=True)

@@ -135,18 +135,22 @@ class Table:
                 raise KeyError(f"{self.name}: column {c.name} missing and not nullable")
         return df.select(exprs)
 
-    def view_sql(self, view: str, files: list[str]) -> str:
-        """DuckDB ``CREATE VIEW`` over absolute Parquet paths, columns in schema order.
+    def view_sql(self, view: str, files: list[str], path_macro: str | None = None) -> str:
+        """DuckDB ``CREATE VIEW`` over Parquet files, columns in schema order.
 
-        Partition columns are stored inside the files too (the hive-style folders are for
-        people and other tools), so the view reads them from the files.
+        ``files`` are absolute paths, or, with ``path_macro``, paths relative to the warehouse
+        that the view passes through that macro (the warehouse's catalogue defines it: the
+        warehouse folder the reader names, so the warehouse can be moved). Partition columns
+        are stored inside the files too (the hive-style folders are for people and other
+        tools), so the view reads them from the files.
         """
         if not files:
             cols = ", ".join(
                 f"CAST(NULL AS {_DUCK[c.dtype]}) AS {_q(c.name)}" for c in self.columns
             )
             return f"CREATE OR REPLACE VIEW {_q(view)} AS SELECT {cols} WHERE false"
-        lst = ", ".join("'" + f.replace("'", "''") + "'" for f in files)
+        lst = ", ".join(_literal(f) if path_macro is None else f"{path_macro}({_literal(f)})"
+                        for f in files)
         cols = ", ".join(_q(c.name) for c in self.columns)
         return (
             f"CREATE OR REPLACE VIEW {_q(view)} AS SELECT {cols} FROM read_parquet([{lst}], "
@@ -176,6 +180,10 @@ _DUCK = {
     "ts": "TIMESTAMPTZ",
     "list_str": "VARCHAR[]",
 }
+
+
+def _literal(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
 
 
 def _q(name: str) -> str:

@@ -236,9 +236,8 @@ def test_10m_bins_equal_a_direct_group_by_of_the_samples(clean20):
 
 
 def test_rerun_into_a_published_work_folder_leaves_the_published_files_alone(tmp_path):
-    """Published tables are hard links to work-folder files: a step that re-writes its output
-    must make a new file, or the warehouse would change under its readers before the new
-    publication is complete (and the previous generation would be lost)."""
+    """Published tables are copies, never links into the work folder (whose files steps
+    rewrite): re-running steps into a published work folder leaves the warehouse as it was."""
     import hashlib
 
     from pipeline.synth import synth_survey
@@ -247,9 +246,10 @@ def test_rerun_into_a_published_work_folder_leaves_the_published_files_alone(tmp
     wh_dir, work = tmp_path / "wh", tmp_path / "work"
     SurveyChain(simulate=False).run(folder, work, wh_dir)
     entry = json.loads((wh_dir / "manifest.json").read_text())["surveys"][folder.name]
-    files = [wh_dir / f for name in ("stiffness", "stiffness_10m", "anomalies", "surveys")
-             for f in entry["files"][name]]
+    files = [wh_dir / f["path"] for name in ("stiffness", "stiffness_10m", "anomalies",
+                                             "surveys") for f in entry["files"][name]]
     before = {f: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+    assert all(f.stat().st_nlink == 1 for f in files)  # shares no inode with _work
     from pipeline.chain import ChainOptions, anomalies_step, assemble_step, invert_step
 
     opts = ChainOptions(inversion="cubic")  # different rows, same work folder

@@ -65,12 +65,23 @@ def test_republish_replaces_rows_never_duplicates(tmp_path):
     assert read_manifest(wh)["surveys"]["S1"]["key"] == "b"
 
 
-def test_old_files_are_collected_after_two_generations(tmp_path):
+def test_data_holds_the_current_files_only_and_snapshots_are_bounded(tmp_path, monkeypatch):
+    """Other tools reading data/** see each survey once; replaced publications stay in the
+    store for open readers, at most TRACKSTIFF_SNAPSHOTS of them, and none at 0 hours."""
     wh = tmp_path / "w"
-    for i, key in enumerate("abcd"):
+    monkeypatch.setenv("TRACKSTIFF_SNAPSHOTS", "2")
+    for i, key in enumerate("abcde"):
         _publish(wh, tmp_path, "S1", 3 + i, 30.0, key=key)
-    files = sorted((wh / "data" / "stiffness").rglob("*.parquet"))
-    assert len(files) == 2  # the current publication and the one before, for open readers
+    mirror = sorted((wh / "data" / "stiffness").rglob("*.parquet"))
+    assert len(mirror) == 1 and mirror[0].is_symlink()
+    assert duckdb.sql(f"select count(*) from read_parquet('{wh}/data/stiffness/**/*.parquet')"
+                      ).fetchall() == [(7,)]
+    assert len(list((wh / "_store" / "S1").iterdir())) == 1 + 2
+    assert len(read_manifest(wh)["retired"]) == 2
+    monkeypatch.setenv("TRACKSTIFF_SNAPSHOT_HOURS", "0")
+    _publish(wh, tmp_path, "S1", 9, 30.0, key="f")
+    assert len(list((wh / "_store" / "S1").iterdir())) == 1
+    assert len(list((wh / "_gen").iterdir())) == 2  # the current generation and the previous
 
 
 def test_reader_holding_the_old_catalogue_keeps_a_whole_view(tmp_path):

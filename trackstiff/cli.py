@@ -93,7 +93,20 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
                 _say(f"{r['survey_id']}: {r['status']}")
     _say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
          f"in {time.perf_counter() - t0:.1f} s")
-    return EXIT_FAILED if n_failed else 0
+    damaged = _cheap_verify(warehouse)
+    return EXIT_FAILED if n_failed or damaged else 0
+
+
+def _cheap_verify(warehouse: Path) -> bool:
+    """The cheap part of verify (sizes, Parquet ends, the small files): one line on stderr
+    naming the first problem if there is any."""
+    from pipeline.verify import verify
+
+    problems = verify(warehouse, full=False)
+    if problems:
+        print(f"trackstiff: warehouse {warehouse} is damaged: {len(problems)} problem(s), "
+              f"first {problems[0].line()}; run `trackstiff verify --repair`", file=sys.stderr)
+    return bool(problems)
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
@@ -240,6 +253,17 @@ def _print_compare(cmp: dict, effects: list[str]) -> None:
         _say(f"note: {note}")
 
 
+def _survey_whole(warehouse: Path, survey_id: str) -> None:
+    """One line, before any work, if a published file of the survey is missing or cut."""
+    from pipeline.verify import verify
+
+    bad = [p for p in verify(warehouse, full=False) if p.survey_id == survey_id
+           and p.kind in ("missing", "damaged")]
+    if bad:
+        raise TrackstiffError(f"survey {survey_id!r}: {bad[0].line()}; run "
+                              "`trackstiff verify --repair`")
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -252,6 +276,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     out = args.output or Path(f"report-{args.survey_id}.html")
     if not out.parent.is_dir():  # before the work, not after it
         raise TrackstiffError(f"{out}: folder {out.parent} does not exist")
+    _survey_whole(args.warehouse, args.survey_id)
     options = ReportOptions(n_worst=args.worst, seed_figures=not args.no_seed_figures,
                             dpi=args.dpi)
     with tqdm(total=len(STEPS), desc="report", unit="section", disable=args.quiet) as bar:
@@ -265,24 +290,62 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_verify(args: argparse.Namespace) -> int:
+    """Check every published file against the manifest; ``--repair`` fixes what it can."""
+    from pipeline.verify import repair, verify
+
+    t0 = time.perf_counter()
+    if args.repair:
+        rep = repair(args.warehouse, progress=_say)
+        for what, items in (("restored", rep.restored), ("rebuilt from raw inputs", rep.rebuilt),
+                            ("moved to _work/_foreign", rep.moved),
+                            ("snapshots dropped", rep.dropped)):
+            if items:
+                _say(f"{what}: {', '.join(items[:10])}{' ...' if len(items) > 10 else ''}")
+        problems = rep.remaining
+    else:
+        problems = verify(args.warehouse, full=not args.quick)
+    for p in problems[:20]:
+        _say(p.line())
+    state = "damaged" if problems else "whole"
+    _say(f"{args.warehouse}: {state}, {len(problems)} problem(s) "
+         f"({'quick' if args.quick else 'full'} check, {time.perf_counter() - t0:.1f} s)")
+    if problems:
+        print(f"trackstiff: {len(problems)} problem(s) in {args.warehouse}"
+              + ("" if args.repair else "; run `trackstiff verify --repair`"), file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def cmd_gc(args: argparse.Namespace) -> int:
+    """Apply the work-space bounds now (docs/reliability.md)."""
+    from pipeline.gc import gc
+
+    _say(gc(args.warehouse, snapshot_hours=args.snapshot_hours).line())
+    return 0
+
+
 def cmd_sql(args: argparse.Namespace) -> int:
+    """One read-only statement (pipeline.readonly_sql: DuckDB's own access controls)."""
     import duckdb
 
-    from pipeline.warehouse import connect_readonly
+    from pipeline.readonly_sql import readonly_connection, run
 
-    con = connect_readonly(args.warehouse)
-    try:
-        rel = con.sql(args.query)
-    except duckdb.Error as exc:
-        raise TrackstiffError(f"SQL error: {str(exc).splitlines()[0]}") from None
-    if rel is None:
-        return 0
-    if args.format == "csv":
-        rel.pl().write_csv(sys.stdout)
-    elif args.format == "json":
-        sys.stdout.write(rel.pl().write_json() + "\n")
-    else:
-        rel.show(max_rows=args.max_rows, max_width=250)
+    with readonly_connection(args.warehouse) as con:
+        rel = run(con, args.query)
+        if rel is None:
+            return 0
+        try:
+            if args.format == "csv":
+                rel.pl().write_csv(sys.stdout)
+            elif args.format == "json":
+                sys.stdout.write(rel.pl().write_json() + "\n")
+            else:
+                rel.show(max_rows=args.max_rows, max_width=250)
+        except duckdb.PermissionException as exc:
+            raise TrackstiffError(f"not allowed: {str(exc).splitlines()[0]}") from None
+        except duckdb.Error as exc:
+            raise TrackstiffError(f"SQL error: {str(exc).splitlines()[0]}") from None
     return 0
 
 
@@ -448,6 +511,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated effects to try (default: every one the model lacks)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_diagnose)
+
+    p = sub.add_parser("verify", help="check every published file against its checksum")
+    _warehouse_arg(p)
+    p.add_argument("--repair", action="store_true",
+                   help="restore or rebuild what is damaged, missing or foreign")
+    p.add_argument("--quick", action="store_true",
+                   help="sizes and file ends only, no hashing (what nightly runs)")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("gc", help="remove old work folders, expired snapshots, leftovers")
+    _warehouse_arg(p)
+    p.add_argument("--snapshot-hours", type=float, default=None,
+                   help="drop replaced publications older than this (default 24; 0: all)")
+    p.set_defaults(func=cmd_gc)
 
     p = sub.add_parser("sql", help="ad hoc read-only SQL on the warehouse")
     p.add_argument("query")

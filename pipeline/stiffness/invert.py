@@ -91,6 +91,20 @@ class _Params:
         return InversionResult(u.reshape(shape), k.reshape(shape), q.reshape(shape))
 
 
+def builder_digest(law: object) -> str:
+    """What a cached table's builder is: the library's source digest
+    (``pipeline.provenance.code_sha256``) and the source of the reaction law's class (a user
+    effect's law lives outside the library), so that a changed builder never serves a table
+    the new code would not build (the cache keys of the foundation tables and wheel curves)."""
+    from pipeline.provenance import code_sha256
+
+    try:
+        law_src = inspect.getsource(type(law))
+    except (OSError, TypeError):  # defined where no source is kept: its qualified name
+        law_src = f"{type(law).__module__}.{type(law).__qualname__}"
+    return hashlib.sha256((code_sha256() + law_src).encode()).hexdigest()
+
+
 def cache_dir() -> Path:
     """Table cache folder: $TRACKSTIFF_CACHE, else ~/.cache/trackstiff."""
     env = os.environ.get("TRACKSTIFF_CACHE")
@@ -356,6 +370,7 @@ class FoundationInversion(_Params):
             "n": [int(self.n_u), int(self.n_P), int(self.n_s)],
             "solver": [cubic.STEP_BETA, cubic.TAIL_BETA, cubic.MIN_STEPS_HALF_A,
                        cubic.NEWTON_RTOL],
+            "code": builder_digest(self.foundation),
         }
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
 

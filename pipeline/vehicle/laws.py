@@ -39,6 +39,7 @@ import numpy as np
 from pipeline.errors import SurveyError, TrackstiffError
 from pipeline.stiffness import cubic, winkler
 from pipeline.stiffness.denoise import track_KE
+from pipeline.stiffness.invert import builder_digest
 from pipeline.vehicle.model import (
     BASELINE_LAWS,
     CONTACT_LAWS,
@@ -123,6 +124,7 @@ def _curve_key(law: cubic.FoundationLaw, EI: float, a: float, u_range, n_u, P_ma
         "P_max_kN": float(P_max), "n_P": int(n_P), "n_eta": int(n_eta),
         "solver": [cubic.STEP_BETA, cubic.TAIL_BETA, cubic.MIN_STEPS_HALF_A,
                    cubic.NEWTON_RTOL],
+        "code": builder_digest(law),
     }  # fmt: skip
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
 
