@@ -439,13 +439,14 @@ def _migrate(warehouse: Path, old: dict) -> dict:
 
 def ensure_catalogue(warehouse: str | Path, extra_tables: dict[str, Table] | None = None) -> Path:
     """Create an empty warehouse (all views, no rows) if there is none yet, convert an old
-    one; returns the catalogue's path."""
+    one, and tidy what a killed writer left (every run starts here, so a crash after a
+    commit is cleaned up even if the run then has nothing to publish). Returns the
+    catalogue's path."""
     warehouse = Path(warehouse).resolve()
-    if current_dir(warehouse) is None:
-        with writer_lock(warehouse):
-            m = open_for_write(warehouse)
-            if current_dir(warehouse) is None:
-                commit(warehouse, m, dict(WAREHOUSE_TABLES, **(extra_tables or {})))
+    with writer_lock(warehouse):
+        m = open_for_write(warehouse)
+        if current_dir(warehouse) is None:
+            commit(warehouse, m, dict(WAREHOUSE_TABLES, **(extra_tables or {})))
     return warehouse / CATALOGUE
 
 

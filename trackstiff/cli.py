@@ -70,8 +70,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str]) -> int:
     from flows.nightly import nightly_flow, scan_inbox
     from pipeline.chain import ChainOptions
+    from pipeline.warehouse import ensure_catalogue
 
     t0 = time.perf_counter()
+    ensure_catalogue(warehouse)  # converts an old warehouse, tidies a killed run's leftovers
     items = scan_inbox(inbox, warehouse, ChainOptions(inversion, tuple(effects)))
     todo = [i for i in items if i.status in ("new", "changed")]
     n_unchanged = sum(i.status == "unchanged" for i in items)
@@ -535,17 +537,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+FLOW_COMMANDS = ("run", "nightly", "demo", "compare")  # they may start Prefect's server
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     warnings.simplefilter("ignore", ResourceWarning)
+    if args.command in FLOW_COMMANDS:
+        from flows.cleanup import guard
+
+        guard()  # SIGTERM interrupts like SIGINT; a killed run's Prefect server is reaped
     try:
         return int(args.func(args) or 0)
     except TrackstiffError as exc:
         print(f"trackstiff: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
-    except KeyboardInterrupt:
-        print("trackstiff: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _interrupted(args.command, str(exc) == "SIGTERM")
+
+
+def _interrupted(command: str, sigterm: bool) -> int:
+    """Stop Prefect's temporary server and exit at once: the warehouse is crash-safe, and
+    flow worker threads would otherwise be waited for."""
+    print(f"trackstiff: interrupted ({'SIGTERM' if sigterm else 'SIGINT'})", file=sys.stderr)
+    code = 143 if sigterm else 130
+    if command in FLOW_COMMANDS:
+        import os
+
+        from flows.cleanup import stop_servers
+
+        stop_servers()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":
