@@ -4,7 +4,8 @@
 
 For each length a `trackstiff synth` survey (not timed) goes through the chain's steps, each
 in its own process so its peak memory (``VmHWM``) is its own: ingest, align, invert,
-simulate (both stiffness cases, batches on threads), anomalies, assemble + publish. Prints
+simulate (both stiffness cases, batches on threads), anomalies, assemble + publish, the
+cheap verify that nightly runs (and, outside the total, the full verify). Prints
 Markdown: wall time and peak memory per step and in all (goal: 1000 km in 120 s and 3 GiB,
 memory flat from 100 to 1000 km).
 """
@@ -22,7 +23,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-STEPS = ("ingest", "align", "invert", "simulate", "anomalies", "publish")
+STEPS = ("ingest", "align", "invert", "simulate", "anomalies", "publish", "verify")
+EXTRA = ("verify_full",)  # timed, not in the total: what `trackstiff verify` costs on demand
 
 CHILD = r"""
 import json, resource, sys, time
@@ -41,10 +43,14 @@ elif step == "simulate":
     chain.simulate_step(folder, work, opts)
 elif step == "anomalies":
     chain.anomalies_step(folder, work, opts)
+elif step in ("verify", "verify_full"):  # the cheap check nightly runs; the full one
+    from pipeline.verify import verify
+    assert verify(wh, full=step == "verify_full") == []
 else:
     st = chain.assemble_step(folder, work, opts)
     publish(wh, st["survey_id"], st["line_id"], st["tables"], key=st["key"],
-            content_sha256=st["content_sha256"], source_dir=st["source_dir"])
+            content_sha256=st["content_sha256"], source_dir=st["source_dir"],
+            options=st["options"])
 # VmHWM, not ru_maxrss: a child started by a big parent inherits the parent's ru_maxrss
 hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM:")]
 peak = int(hwm[0].split()[1]) / 1024 if hwm else \
@@ -55,7 +61,7 @@ print(json.dumps({"wall_s": time.perf_counter() - t, "peak_MiB": peak}))
 
 def run_steps(folder: Path, work: Path, wh: Path) -> dict[str, dict]:
     out = {}
-    for step in STEPS:
+    for step in (*STEPS, *EXTRA):
         res = subprocess.run([sys.executable, "-c", CHILD, step, str(folder), str(work), str(wh)],
                              capture_output=True, text=True, check=True)
         out[step] = json.loads(res.stdout.strip().splitlines()[-1])
@@ -91,12 +97,13 @@ def main() -> int:
     head = " | ".join(f"{km:g} km wall | {km:g} km peak" for km in args.km)
     print(f"| step | {head} |")
     print("|---|" + "---|---|" * len(args.km))
-    for step in (*STEPS, "total"):
+    for step in (*STEPS, "total", *EXTRA):
         cells = []
         for km in args.km:
             r = results[km]
-            wall = sum(v["wall_s"] for v in r.values()) if step == "total" else r[step]["wall_s"]
-            peak = max(v["peak_MiB"] for v in r.values()) if step == "total" else \
+            steps = [v for k, v in r.items() if k in STEPS]
+            wall = sum(v["wall_s"] for v in steps) if step == "total" else r[step]["wall_s"]
+            peak = max(v["peak_MiB"] for v in steps) if step == "total" else \
                 r[step]["peak_MiB"]
             cells.append(f"{wall:.1f} s | {peak:.0f} MiB")
         print(f"| {step} | {' | '.join(cells)} |")

@@ -208,14 +208,25 @@ def publish(
     the processing (content hash plus options); ``options`` (the chain's) let ``verify
     --repair`` rebuild the survey from its raw inputs. Returns the publication id.
     """
-    import pyarrow.parquet as pq
-
     warehouse = Path(warehouse).resolve()
     known = dict(WAREHOUSE_TABLES, **(extra_tables or {}))
     for name in tables:
         if name not in known:
             raise TrackstiffError(f"unknown warehouse table {name!r}")
     pub = _now().strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
+    try:
+        return _publish(warehouse, survey_id, line_id, tables, pub, known, key=key,
+                        content_sha256=content_sha256, source_dir=source_dir, options=options)
+    except OSError as exc:  # a full disk, a read-only warehouse: one line, nothing committed
+        raise TrackstiffError(f"{warehouse}: cannot publish {survey_id}: {exc.strerror or exc}"
+                              f"{f' ({exc.filename})' if exc.filename else ''}") from None
+
+
+def _publish(warehouse: Path, survey_id: str, line_id: str, tables: dict, pub: str,
+             known: dict[str, Table], *, key: str, content_sha256: str, source_dir: str,
+             options: dict | None) -> str:
+    import pyarrow.parquet as pq
+
     with writer_lock(warehouse):
         manifest = open_for_write(warehouse)
         folder = warehouse / STORE / survey_id / pub
