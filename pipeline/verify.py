@@ -11,7 +11,8 @@
 
 The cheap check (``full=False``, what ``nightly`` runs) reads only sizes, 8 bytes of each
 Parquet file and the two small files; the full one hashes every file (docs/reliability.md
-has both speeds).
+has both speeds). :func:`scrub` (what ``nightly`` adds to the cheap check) hashes the files
+least recently hashed, up to a byte budget, so every file is hashed in turn.
 
 :func:`repair` restores bit-identical copies where it has a good one (the backups; the work
 folder's file the publication was copied from, if its SHA-256 still matches), rebuilds a
@@ -23,6 +24,7 @@ timestamps; else a new publication of the survey), moves foreign files to
 from __future__ import annotations
 
 import datetime as dt
+import json
 import os
 import shutil
 from dataclasses import dataclass
@@ -73,6 +75,43 @@ def verify(warehouse: str | Path, *, full: bool = True) -> list[Problem]:
     warehouse = Path(warehouse).resolve()
     with writer_lock(warehouse, shared=True):
         return _verify(warehouse, full)
+
+
+SCRUB_STATE = ".scrub.json"  # in _work: relative path -> when it was last hashed (UTC)
+SCRUB_GB = 2.0  # nightly's default scrub budget, GB (1e9 bytes) a night
+
+
+def scrub(warehouse: str | Path, budget_bytes: int) -> list[Problem]:
+    """Hash the published files least recently hashed, up to ``budget_bytes`` bytes in all
+    (at least one file when the budget is above 0; 0 or less: none), and report those whose
+    SHA-256 differs. What ``nightly`` adds to the cheap check: a warehouse smaller than the
+    budget is hashed whole every night, a bigger one in turns. Missing or resized files are
+    left to :func:`verify`. The times are kept in ``_work/.scrub.json``."""
+    warehouse = Path(warehouse).resolve()
+    if budget_bytes <= 0:
+        return []
+    state_path = warehouse / WORK / SCRUB_STATE
+    try:
+        state = json.loads(state_path.read_text())
+    except (OSError, ValueError):
+        state = {}
+    if not isinstance(state, dict):
+        state = {}
+    out, done_bytes = [], 0
+    with writer_lock(warehouse, shared=True):
+        files = all_files(read_manifest(warehouse))
+        now = dt.datetime.now(dt.UTC).isoformat()
+        for rel in sorted(files, key=lambda r: (str(state.get(r, "")), r)):
+            if done_bytes >= budget_bytes:
+                break
+            p, f = warehouse / rel, files[rel]
+            if p.is_file() and fsio.sha256_file(p)[0] != f["sha256"]:
+                out.append(Problem("damaged", rel, f["survey_id"], "SHA-256 differs"))
+            state[rel] = now
+            done_bytes += f.get("bytes") or 0
+        state_path.parent.mkdir(parents=True, exist_ok=True)
+        fsio.write_json(state_path, {k: v for k, v in state.items() if k in files})
+    return out
 
 
 def _verify(warehouse: Path, full: bool) -> list[Problem]:

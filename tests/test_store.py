@@ -333,3 +333,49 @@ def test_changed_table_builder_never_serves_the_cached_table(tmp_path, monkeypat
     changed = CubicInversion(1.3e7, 1.22, 1.78, **small)
     assert changed.table_key() != key and not changed.fit().from_cache_
     assert curve_key() != before
+
+
+@pytest.fixture
+def prefect_loaded():
+    """Prefect imported before capsys starts: its console log handler keeps the stream it
+    was made with, and capsys's is closed after the test (a later flow's log then kills
+    its thread: "I/O operation on closed file")."""
+    import flows.nightly  # noqa: F401
+
+
+def test_nightly_fails_loudly_on_damage_its_scrub_finds_a_changed_byte(prefect_loaded,
+                                                                        tmp_path, capsys):
+    """nightly's check: sizes and file ends of every file, and the files least recently
+    hashed up to a budget. A changed byte in the middle of a Parquet file passes the cheap
+    part; the scrub finds it (at once under the budget, in turns over it)."""
+    from pipeline.verify import scrub
+
+    wh = _warehouse(tmp_path)
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 0
+    files = sorted(all_files(read_manifest(wh)))
+    target = wh / files[-1]
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    target.write_bytes(bytes(data))
+    assert verify(wh, full=False) == []  # the cheap part cannot see it
+    turns = [scrub(wh, 1) for _ in files]  # one file a turn: every file within len(files)
+    assert sum(len(t) for t in turns) == 1
+    capsys.readouterr()
+    assert main(["nightly", str(inbox), "--warehouse", str(wh), "--scrub-gb", "0"]) == 0
+    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 1  # default 2 GB: all
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and files[-1] in err[0] and "verify --repair" in err[0]
+
+
+def test_nightly_scrub_budget_from_the_option_else_the_environment(monkeypatch):
+    from trackstiff.cli import _scrub_budget_gb
+
+    monkeypatch.delenv("TRACKSTIFF_SCRUB_GB", raising=False)
+    assert _scrub_budget_gb(None) == 2.0
+    monkeypatch.setenv("TRACKSTIFF_SCRUB_GB", "0.5")
+    assert _scrub_budget_gb(None) == 0.5 and _scrub_budget_gb(3) == 3
+    monkeypatch.setenv("TRACKSTIFF_SCRUB_GB", "lots")
+    with pytest.raises(TrackstiffError, match="TRACKSTIFF_SCRUB_GB"):
+        _scrub_budget_gb(None)

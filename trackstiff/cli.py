@@ -67,12 +67,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str]) -> int:
+def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str],
+                   scrub_gb: float | None = None) -> int:
     from flows.nightly import nightly_flow, scan_inbox
     from pipeline.chain import ChainOptions
     from pipeline.warehouse import ensure_catalogue
 
     t0 = time.perf_counter()
+    scrub_gb = _scrub_budget_gb(scrub_gb)  # a bad $TRACKSTIFF_SCRUB_GB fails before the work
     ensure_catalogue(warehouse)  # converts an old warehouse, tidies a killed run's leftovers
     items = scan_inbox(inbox, warehouse, ChainOptions(inversion, tuple(effects)))
     todo = [i for i in items if i.status in ("new", "changed")]
@@ -95,16 +97,35 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
                 _say(f"{r['survey_id']}: {r['status']}")
     _say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
          f"in {time.perf_counter() - t0:.1f} s")
-    damaged = _cheap_verify(warehouse)
+    damaged = _cheap_verify(warehouse, scrub_gb)
     return EXIT_FAILED if n_failed or damaged else 0
 
 
-def _cheap_verify(warehouse: Path) -> bool:
-    """The cheap part of verify (sizes, Parquet ends, the small files): one line on stderr
-    naming the first problem if there is any."""
-    from pipeline.verify import verify
+def _scrub_budget_gb(scrub_gb: float | None) -> float:
+    """nightly's scrub budget in GB (1e9 bytes): ``scrub_gb`` if given, else
+    ``$TRACKSTIFF_SCRUB_GB``, else 2."""
+    import os
+
+    from pipeline.verify import SCRUB_GB
+
+    if scrub_gb is not None:
+        return scrub_gb
+    try:
+        return float(os.environ.get("TRACKSTIFF_SCRUB_GB", SCRUB_GB))
+    except ValueError:
+        raise TrackstiffError("TRACKSTIFF_SCRUB_GB must be a number of GB") from None
+
+
+def _cheap_verify(warehouse: Path, scrub_gb: float | None = None) -> bool:
+    """The cheap part of verify (sizes, Parquet ends, the small files) and a scrub of the
+    files least recently hashed, up to :func:`_scrub_budget_gb` GB: one line on stderr naming
+    the first problem if there is any."""
+    from pipeline.verify import scrub, verify
 
     problems = verify(warehouse, full=False)
+    seen = {p.path for p in problems}
+    budget_bytes = int(_scrub_budget_gb(scrub_gb) * 1e9)
+    problems += [p for p in scrub(warehouse, budget_bytes) if p.path not in seen]
     if problems:
         print(f"trackstiff: warehouse {warehouse} is damaged: {len(problems)} problem(s), "
               f"first {problems[0].line()}; run `trackstiff verify --repair`", file=sys.stderr)
@@ -112,7 +133,8 @@ def _cheap_verify(warehouse: Path) -> bool:
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
-    return _process_inbox(args.inbox, args.warehouse, args.inversion, _effects(args.effects))
+    return _process_inbox(args.inbox, args.warehouse, args.inversion, _effects(args.effects),
+                          args.scrub_gb)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -449,6 +471,10 @@ def build_parser() -> argparse.ArgumentParser:
     _warehouse_arg(p)
     p.add_argument("--effects", default=None)
     p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler")
+    p.add_argument("--scrub-gb", type=float, default=None, metavar="GB",
+                   help="after the surveys, hash the published files least recently hashed, "
+                        "up to GB gigabytes (1e9 bytes), besides the cheap check of every "
+                        "file (default $TRACKSTIFF_SCRUB_GB, else 2; 0: no hashing)")
     p.set_defaults(func=cmd_nightly)
 
     p = sub.add_parser("serve", help="nightly over INBOX on a cron schedule (needs a Prefect "
