@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import hashlib
 import json
 import os
 import platform
@@ -142,7 +143,8 @@ def void_location(summary: dict, truth: dict, span: tuple[float, float]) -> dict
 def run_case(out: Path, part: str, hidden, params: dict, seed: int, km: float,
              noise: str = "white 0.15 mm") -> dict:
     tag = ("+".join(hidden) if isinstance(hidden, (list, tuple)) else hidden) or "clean"
-    name = f"B{seed}-{abs(hash((part, tag, noise))) % 10_000:04d}"  # no hint in the id
+    digest = hashlib.sha256(f"{part}|{tag}|{noise}".encode()).hexdigest()[:4]
+    name = f"B{seed}-{digest}"  # no hint in the id
     t0 = time.perf_counter()
     root = make_survey(out, name, hidden, params, seed, km, *NOISES[noise])
     truth = json.loads((out / "in" / f"{name}.truth.json").read_text())
@@ -361,6 +363,8 @@ def main() -> None:
     ap.add_argument("--timing-km", type=float, default=12.0)
     ap.add_argument("--naive", type=Path, default=None,
                     help="a checkout of the lab before issue 11: diagnose the same surveys")
+    ap.add_argument("--naive-parts", default="matrix,outside,pairs",
+                    help="the parts whose surveys the naive lab diagnoses too")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--max-gib", type=float, default=12.0)
     args = ap.parse_args()
@@ -377,7 +381,7 @@ def main() -> None:
                 continue
             r = run_case(args.out, part, hidden, params, seed, km, noise)
             r["km"] = km
-            if args.naive is not None and part != "timing":
+            if args.naive is not None and part in args.naive_parts.split(","):
                 r["naive"] = naive_case(args.naive, args.out, r)
             results.append(r)
             with open(log, "a") as fh:

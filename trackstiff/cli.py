@@ -107,11 +107,15 @@ def _record_lab(warehouse: Path, survey_id: str, key: str | None, kind: str) -> 
     return history.append(warehouse, survey_id, rec)
 
 
-def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str]) -> int:
+def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str],
+                   scrub_gb: float | None = None) -> int:
     from flows.nightly import nightly_flow, scan_inbox
     from pipeline.chain import ChainOptions
+    from pipeline.warehouse import ensure_catalogue
 
     t0 = time.perf_counter()
+    scrub_gb = _scrub_budget_gb(scrub_gb)  # a bad $TRACKSTIFF_SCRUB_GB fails before the work
+    ensure_catalogue(warehouse)  # converts an old warehouse, tidies a killed run's leftovers
     items = scan_inbox(inbox, warehouse, ChainOptions(inversion, tuple(effects)))
     todo = [i for i in items if i.status in ("new", "changed")]
     n_unchanged = sum(i.status == "unchanged" for i in items)
@@ -134,14 +138,47 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
                 _record_lab(warehouse, r["survey_id"], r.get("key"), "run")
     _say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
          f"in {time.perf_counter() - t0:.1f} s")
-    return EXIT_FAILED if n_failed else 0
+    damaged = _cheap_verify(warehouse, scrub_gb)
+    return EXIT_FAILED if n_failed or damaged else 0
+
+
+def _scrub_budget_gb(scrub_gb: float | None) -> float:
+    """nightly's scrub budget in GB (1e9 bytes): ``scrub_gb`` if given, else
+    ``$TRACKSTIFF_SCRUB_GB``, else 2."""
+    import os
+
+    from pipeline.verify import SCRUB_GB
+
+    if scrub_gb is not None:
+        return scrub_gb
+    try:
+        return float(os.environ.get("TRACKSTIFF_SCRUB_GB", SCRUB_GB))
+    except ValueError:
+        raise TrackstiffError("TRACKSTIFF_SCRUB_GB must be a number of GB") from None
+
+
+def _cheap_verify(warehouse: Path, scrub_gb: float | None = None) -> bool:
+    """The cheap part of verify (sizes, Parquet ends, the small files) and a scrub of the
+    files least recently hashed, up to :func:`_scrub_budget_gb` GB: one line on stderr naming
+    the first problem if there is any."""
+    from pipeline.verify import scrub, verify
+
+    problems = verify(warehouse, full=False)
+    seen = {p.path for p in problems}
+    budget_bytes = int(_scrub_budget_gb(scrub_gb) * 1e9)
+    problems += [p for p in scrub(warehouse, budget_bytes) if p.path not in seen]
+    if problems:
+        print(f"trackstiff: warehouse {warehouse} is damaged: {len(problems)} problem(s), "
+              f"first {problems[0].line()}; run `trackstiff verify --repair`", file=sys.stderr)
+    return bool(problems)
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
     checks.folder(args.inbox, "inbox folder")
     effects = _effects(args.effects)
     _check_options(args.inversion, effects, [])
-    return _process_inbox(args.inbox, args.warehouse, args.inversion, effects)
+    return _process_inbox(args.inbox, args.warehouse, args.inversion, effects,
+                          args.scrub_gb)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -323,6 +360,17 @@ def _print_compare(cmp: dict, effects: list[str]) -> None:
         _say(f"note: {note}")
 
 
+def _survey_whole(warehouse: Path, survey_id: str) -> None:
+    """One line, before any work, if a published file of the survey is missing or cut."""
+    from pipeline.verify import verify
+
+    bad = [p for p in verify(warehouse, full=False) if p.survey_id == survey_id
+           and p.kind in ("missing", "damaged")]
+    if bad:
+        raise TrackstiffError(f"survey {survey_id!r}: {bad[0].line()}; run "
+                              "`trackstiff verify --repair`")
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     checks.in_range("--dpi", args.dpi, 30, 600)
     checks.in_range("--worst", args.worst, 0, 6)  # pipeline.report.sections.MAX_WORST
@@ -332,6 +380,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from pipeline.report import STEPS, ReportOptions, build_report, write_report
 
+    _survey_whole(args.warehouse, args.survey_id)
     options = ReportOptions(n_worst=args.worst, seed_figures=not args.no_seed_figures,
                             dpi=args.dpi)
     with tqdm(total=len(STEPS), desc="report", unit="section", disable=args.quiet) as bar:
@@ -357,24 +406,62 @@ def cmd_explore(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_verify(args: argparse.Namespace) -> int:
+    """Check every published file against the manifest; ``--repair`` fixes what it can."""
+    from pipeline.verify import repair, verify
+
+    t0 = time.perf_counter()
+    if args.repair:
+        rep = repair(args.warehouse, progress=_say)
+        for what, items in (("restored", rep.restored), ("rebuilt from raw inputs", rep.rebuilt),
+                            ("moved to _work/_foreign", rep.moved),
+                            ("snapshots dropped", rep.dropped)):
+            if items:
+                _say(f"{what}: {', '.join(items[:10])}{' ...' if len(items) > 10 else ''}")
+        problems = rep.remaining
+    else:
+        problems = verify(args.warehouse, full=not args.quick)
+    for p in problems[:20]:
+        _say(p.line())
+    state = "damaged" if problems else "whole"
+    _say(f"{args.warehouse}: {state}, {len(problems)} problem(s) "
+         f"({'quick' if args.quick else 'full'} check, {time.perf_counter() - t0:.1f} s)")
+    if problems:
+        print(f"trackstiff: {len(problems)} problem(s) in {args.warehouse}"
+              + ("" if args.repair else "; run `trackstiff verify --repair`"), file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def cmd_gc(args: argparse.Namespace) -> int:
+    """Apply the work-space bounds now (docs/reliability.md)."""
+    from pipeline.gc import gc
+
+    _say(gc(args.warehouse, snapshot_hours=args.snapshot_hours).line())
+    return 0
+
+
 def cmd_sql(args: argparse.Namespace) -> int:
+    """One read-only statement (pipeline.readonly_sql: DuckDB's own access controls)."""
     import duckdb
 
-    from pipeline.warehouse import connect_readonly
+    from pipeline.readonly_sql import readonly_connection, run
 
-    con = connect_readonly(args.warehouse)
-    try:
-        rel = con.sql(args.query)
-    except duckdb.Error as exc:
-        raise TrackstiffError(f"SQL error: {str(exc).splitlines()[0]}") from None
-    if rel is None:
-        return 0
-    if args.format == "csv":
-        rel.pl().write_csv(sys.stdout)
-    elif args.format == "json":
-        sys.stdout.write(rel.pl().write_json() + "\n")
-    else:
-        rel.show(max_rows=args.max_rows, max_width=250)
+    with readonly_connection(args.warehouse) as con:
+        rel = run(con, args.query)
+        if rel is None:
+            return 0
+        try:
+            if args.format == "csv":
+                rel.pl().write_csv(sys.stdout)
+            elif args.format == "json":
+                sys.stdout.write(rel.pl().write_json() + "\n")
+            else:
+                rel.show(max_rows=args.max_rows, max_width=250)
+        except duckdb.PermissionException as exc:
+            raise TrackstiffError(f"not allowed: {str(exc).splitlines()[0]}") from None
+        except duckdb.Error as exc:
+            raise TrackstiffError(f"SQL error: {str(exc).splitlines()[0]}") from None
     return 0
 
 
@@ -522,6 +609,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("inbox", type=Path, metavar="INBOX", help="folder of survey folders")
     _warehouse_arg(p)
     _run_options(p, modules=False)
+    p.add_argument("--scrub-gb", type=float, default=None, metavar="GB",
+                   help="after the surveys, hash the published files least recently hashed, "
+                        "up to GB gigabytes (1e9 bytes), besides the cheap check of every "
+                        "file (default $TRACKSTIFF_SCRUB_GB, else 2; 0: no hashing)")
     p.set_defaults(func=cmd_nightly)
 
     p = sub.add_parser("serve", help="nightly over INBOX on a cron schedule (needs a Prefect "
@@ -615,6 +706,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_diagnose)
 
+    p = sub.add_parser("verify", help="check every published file against its checksum")
+    _warehouse_arg(p)
+    p.add_argument("--repair", action="store_true",
+                   help="restore or rebuild what is damaged, missing or foreign")
+    p.add_argument("--quick", action="store_true",
+                   help="sizes and file ends only, no hashing (what nightly runs)")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("gc", help="remove old work folders, expired snapshots, leftovers")
+    _warehouse_arg(p)
+    p.add_argument("--snapshot-hours", type=float, default=None,
+                   help="drop replaced publications older than this (default 24; 0: all)")
+    p.set_defaults(func=cmd_gc)
+
     p = sub.add_parser("sql", help="ad hoc read-only SQL on the warehouse")
     p.add_argument("query", metavar="QUERY", help="one SQL statement (DuckDB dialect)")
     _warehouse_arg(p)
@@ -626,6 +731,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+FLOW_COMMANDS = ("run", "nightly", "demo", "compare")  # they may start Prefect's server
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     warnings.simplefilter("ignore", ResourceWarning)
@@ -633,14 +741,34 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = _one_line_warning
     if args.func is not cmd_serve:
         _quiet_prefect(getattr(args, "verbose", False))
+    if args.command in FLOW_COMMANDS:
+        from flows.cleanup import guard
+
+        guard()  # SIGTERM interrupts like SIGINT; a killed run's Prefect server is reaped
     try:
         return int(args.func(args) or 0)
     except TrackstiffError as exc:
         print(f"trackstiff: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
-    except KeyboardInterrupt:
-        print("trackstiff: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _interrupted(args.command, str(exc) == "SIGTERM")
+
+
+def _interrupted(command: str, sigterm: bool) -> int:
+    """Stop Prefect's temporary server and exit at once: the warehouse is crash-safe, and
+    flow worker threads would otherwise be waited for."""
+    print(f"trackstiff: interrupted ({'SIGTERM' if sigterm else 'SIGINT'})", file=sys.stderr)
+    code = 143 if sigterm else 130
+    if command in FLOW_COMMANDS:
+        import os
+
+        from flows.cleanup import stop_servers
+
+        stop_servers()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":
