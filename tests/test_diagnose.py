@@ -218,7 +218,10 @@ def test_cli_diagnoses_a_published_survey_and_publishes_the_rows(tmp_path, capsy
     out = json.loads(capsys.readouterr().out)
     rows = out["candidates"]
     assert [r["effect"] for r in rows if r["verdict"] == "missing"] == ["rail_profile"]
-    assert out["survey_id"] == "SYN-13-rail_profile" and "rail_profile" in out["conclusion"]
+    assert out["survey_id"] == root.name and "rail_profile" in out["conclusion"]
+    steps = out["steps"]["diagnosis"]  # the staircase: the error falls as rail_profile is added
+    assert any(e.startswith("rail_profile") for e in steps[-1]["effects"])
+    assert steps[-1]["heldout_rmse"] < 0.5 * steps[0]["heldout_rmse"]
     con = connect_readonly(wh_dir)
     seen = con.sql("select effect, verdict from diagnosis order by effect").fetchall()
     assert ("rail_profile", "missing") in seen and len(seen) == len(rows)

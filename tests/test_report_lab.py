@@ -80,11 +80,11 @@ def built(tmp_path_factory) -> dict:
 @pytest.fixture(scope="module")
 def diagnosed(built) -> dict:
     """A copy of the warehouse with the effect-free run diagnosed and republished (as
-    ``trackstiff diagnose`` does): rail_profile must come out missing, void cannot be tried
-    (the survey lists no void intervals)."""
+    ``trackstiff diagnose`` does): rail_profile must come out missing; void is searched for
+    (the survey lists no void intervals) and has none to find."""
     tmp = built["tmp"]
     wh = tmp / "whd"
-    shutil.copytree(built["wh"], wh)
+    shutil.copytree(built["wh"], wh, symlinks=True)  # as cp -r does: `current` stays a link
     options = ChainOptions("winkler", (), 5.0)
     diagnose_step(built["folder"], tmp / "work0", options, candidates=("rail_profile", "void"),
                   n_boot=400, max_steps=1)

@@ -370,12 +370,12 @@ def test_nightly_fails_loudly_on_damage_its_scrub_finds_a_changed_byte(prefect_l
 
 
 def test_nightly_scrub_budget_from_the_option_else_the_environment(monkeypatch):
-    from trackstiff.cli import _scrub_budget_gb
+    from trackstiff.store_cli import scrub_budget_gb
 
     monkeypatch.delenv("TRACKSTIFF_SCRUB_GB", raising=False)
-    assert _scrub_budget_gb(None) == 2.0
+    assert scrub_budget_gb(None) == 2.0
     monkeypatch.setenv("TRACKSTIFF_SCRUB_GB", "0.5")
-    assert _scrub_budget_gb(None) == 0.5 and _scrub_budget_gb(3) == 3
+    assert scrub_budget_gb(None) == 0.5 and scrub_budget_gb(3) == 3
     monkeypatch.setenv("TRACKSTIFF_SCRUB_GB", "lots")
     with pytest.raises(TrackstiffError, match="TRACKSTIFF_SCRUB_GB"):
-        _scrub_budget_gb(None)
+        scrub_budget_gb(None)

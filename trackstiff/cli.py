@@ -16,9 +16,17 @@ from pathlib import Path
 
 from pipeline.errors import TrackstiffError
 from trackstiff import checks
+from trackstiff.common import (
+    EXIT_FAILED,
+    EXIT_USER_ERROR,
+    check_options,
+    effect_specs,
+    module_paths,
+    say,
+)
+from trackstiff.lab_cli import cmd_compare, cmd_diagnose, record_lab
+from trackstiff.store_cli import cheap_verify, cmd_gc, cmd_verify, scrub_budget_gb, survey_whole
 
-EXIT_USER_ERROR = 2
-EXIT_FAILED = 1
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = REPO_ROOT / "data_samples"
 
@@ -26,33 +34,6 @@ SAMPLES = REPO_ROOT / "data_samples"
 def _warehouse_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warehouse", type=Path, default=checks.default_warehouse(),
                    help="warehouse folder (default $TRACKSTIFF_WAREHOUSE, else ./warehouse)")
-
-
-def _effects(value: str | None) -> list[str]:
-    """``--effects`` as one spec per effect (``name:k=v,k=v`` keeps its commas)."""
-    from pipeline.effects import split_specs
-
-    return split_specs(value)
-
-
-def _modules(values: list[str] | None) -> list[str]:
-    """``--effects-module`` values: files made absolute (flow tasks may run elsewhere)."""
-    return [str(Path(v).resolve()) if v.endswith(".py") or Path(v).exists() else v
-            for v in values or []]
-
-
-def _check_options(inversion: str, effects: list[str], modules: list[str]) -> None:
-    """Unknown effects, bad parameters and broken effect modules stop here, in one line,
-    before Prefect, polars or the chain are imported (``trackstiff.checks``)."""
-    from pipeline.effects import make_effects
-
-    if inversion not in ("winkler", "cubic"):
-        raise TrackstiffError(f"--inversion {inversion!r}: choose winkler or cubic")
-    make_effects(effects, tuple(modules))
-
-
-def _say(msg: str) -> None:
-    print(msg, flush=True)
 
 
 def _quiet_prefect(verbose: bool) -> None:
@@ -69,8 +50,8 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 def cmd_run(args: argparse.Namespace) -> int:
     checks.survey_folder(args.survey_dir)
-    effects, modules = _effects(args.effects), _modules(args.effects_module)
-    _check_options(args.inversion, effects, modules)
+    effects, modules = effect_specs(args.effects), module_paths(args.effects_module)
+    check_options(args.inversion, effects, modules)
     from pipeline.survey import open_survey
 
     open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
@@ -82,29 +63,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"trackstiff: {state.message}", file=sys.stderr)
         return EXIT_FAILED
     res = state.result()
-    _say(f"{res['survey_id']}: {res['status']} -> {args.warehouse}")
-    _record_lab(args.warehouse, res["survey_id"], res.get("key"), "run")
+    say(f"{res['survey_id']}: {res['status']} -> {args.warehouse}")
+    if res["status"] == "published":  # a skipped run made no new model run to record
+        record_lab(args.warehouse, res["survey_id"], res.get("key"), "run")
     return 0
-
-
-def _record_lab(warehouse: Path, survey_id: str, key: str | None, kind: str) -> dict | None:
-    """Append the compare of the model run ``key`` to the survey's lab history (every run,
-    compare and diagnose does: ``pipeline.lab.history``); returns the record."""
-    import json
-
-    import polars as pl
-
-    from pipeline.lab import history
-
-    if not key:
-        return None
-    work = Path(warehouse).resolve() / "_work" / survey_id / key[:16]
-    cmp_path, res_path = work / "compare.json", work / "derived" / "residuals.parquet"
-    if not cmp_path.exists() or not res_path.exists():
-        return None
-    rec = history.compare_record(kind, json.loads(cmp_path.read_text()),
-                                 pl.read_parquet(res_path))
-    return history.append(warehouse, survey_id, rec)
 
 
 def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str],
@@ -114,7 +76,7 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
     from pipeline.warehouse import ensure_catalogue
 
     t0 = time.perf_counter()
-    scrub_gb = _scrub_budget_gb(scrub_gb)  # a bad $TRACKSTIFF_SCRUB_GB fails before the work
+    scrub_gb = scrub_budget_gb(scrub_gb)  # a bad $TRACKSTIFF_SCRUB_GB fails before the work
     ensure_catalogue(warehouse)  # converts an old warehouse, tidies a killed run's leftovers
     items = scan_inbox(inbox, warehouse, ChainOptions(inversion, tuple(effects)))
     todo = [i for i in items if i.status in ("new", "changed")]
@@ -122,7 +84,7 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
     n_failed = 0
     for item in items:
         if item.status == "unchanged":
-            _say(f"{item.survey_id}: unchanged, skipped")
+            say(f"{item.survey_id}: unchanged, skipped")
         elif item.status == "error":
             n_failed += 1
             print(f"trackstiff: {item.message}", file=sys.stderr)
@@ -134,60 +96,30 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
                 print(f"trackstiff: {r['message']}", file=sys.stderr)
             else:
                 n_done += 1
-                _say(f"{r['survey_id']}: {r['status']}")
-                _record_lab(warehouse, r["survey_id"], r.get("key"), "run")
-    _say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
+                say(f"{r['survey_id']}: {r['status']}")
+                if r["status"] == "published":
+                    record_lab(warehouse, r["survey_id"], r.get("key"), "run")
+    say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
          f"in {time.perf_counter() - t0:.1f} s")
-    damaged = _cheap_verify(warehouse, scrub_gb)
+    damaged = cheap_verify(warehouse, scrub_gb)
     return EXIT_FAILED if n_failed or damaged else 0
-
-
-def _scrub_budget_gb(scrub_gb: float | None) -> float:
-    """nightly's scrub budget in GB (1e9 bytes): ``scrub_gb`` if given, else
-    ``$TRACKSTIFF_SCRUB_GB``, else 2."""
-    import os
-
-    from pipeline.verify import SCRUB_GB
-
-    if scrub_gb is not None:
-        return scrub_gb
-    try:
-        return float(os.environ.get("TRACKSTIFF_SCRUB_GB", SCRUB_GB))
-    except ValueError:
-        raise TrackstiffError("TRACKSTIFF_SCRUB_GB must be a number of GB") from None
-
-
-def _cheap_verify(warehouse: Path, scrub_gb: float | None = None) -> bool:
-    """The cheap part of verify (sizes, Parquet ends, the small files) and a scrub of the
-    files least recently hashed, up to :func:`_scrub_budget_gb` GB: one line on stderr naming
-    the first problem if there is any."""
-    from pipeline.verify import scrub, verify
-
-    problems = verify(warehouse, full=False)
-    seen = {p.path for p in problems}
-    budget_bytes = int(_scrub_budget_gb(scrub_gb) * 1e9)
-    problems += [p for p in scrub(warehouse, budget_bytes) if p.path not in seen]
-    if problems:
-        print(f"trackstiff: warehouse {warehouse} is damaged: {len(problems)} problem(s), "
-              f"first {problems[0].line()}; run `trackstiff verify --repair`", file=sys.stderr)
-    return bool(problems)
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
     checks.folder(args.inbox, "inbox folder")
-    effects = _effects(args.effects)
-    _check_options(args.inversion, effects, [])
+    effects = effect_specs(args.effects)
+    check_options(args.inversion, effects, [])
     return _process_inbox(args.inbox, args.warehouse, args.inversion, effects,
                           args.scrub_gb)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
     checks.folder(args.inbox, "inbox folder")
-    _check_options(args.inversion, _effects(args.effects), [])
+    check_options(args.inversion, effect_specs(args.effects), [])
     from flows.serve import serve_inbox
 
     serve_inbox(args.inbox, args.warehouse, args.cron, args.timezone, args.name,
-                args.inversion, _effects(args.effects))
+                args.inversion, effect_specs(args.effects))
     return 0
 
 
@@ -196,32 +128,32 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if not SAMPLES.is_dir():
         raise TrackstiffError(f"{SAMPLES}: bundled samples not found")
-    _say(f"Processing the bundled sample surveys in {SAMPLES} into {args.warehouse} ...")
+    say(f"Processing the bundled sample surveys in {SAMPLES} into {args.warehouse} ...")
     status = _process_inbox(SAMPLES, args.warehouse, "winkler", [])
     con = connect_readonly(args.warehouse)
-    _say("\nPublished surveys:")
+    say("\nPublished surveys:")
     con.sql("select survey_id, line_id, round(km, 2) as km, n_samples, n_rejected, "
             "alignment_quality, round(geometry_offset_m, 2) as geometry_offset_m "
             "from surveys order by survey_id").show()
-    _say("Stiffness by survey and rail:")
+    say("Stiffness by survey and rail:")
     con.sql("select survey_id, rail, count(*) as samples, "
             "round(median(u_MPa), 1) as median_u_MPa, "
             "round(median(KE_kN_per_mm), 1) as median_KE_kN_per_mm "
             "from stiffness group by all order by all").show()
-    _say("Anomalies by survey and kind (thresholds: pipeline/thresholds.toml):")
+    say("Anomalies by survey and kind (thresholds: pipeline/thresholds.toml):")
     con.sql("select survey_id, kind, count(*) as stretches, min(feature) as a_nearest_feature "
             "from anomalies group by all order by all").show()
-    _say("Quarantined rows by file (first 10):")
+    say("Quarantined rows by file (first 10):")
     con.sql("select survey_id, file, row, \"column\", reason from rejected "
             "order by survey_id, file, row limit 10").show()
-    _say(f"Ask more with: .venv/bin/trackstiff sql \"select ...\" --warehouse {args.warehouse}")
-    _say(f"The seed paper's figures, reproduced on a synthetic survey: {REPO_ROOT / 'docs'}"
+    say(f"Ask more with: .venv/bin/trackstiff sql \"select ...\" --warehouse {args.warehouse}")
+    say(f"The seed paper's figures, reproduced on a synthetic survey: {REPO_ROOT / 'docs'}"
          "/figures.md")
     report = _demo_report(args.warehouse, con)
     if report:
-        _say(f"The HTML report of {report.stem.removeprefix('report-')}: {report}")
+        say(f"The HTML report of {report.stem.removeprefix('report-')}: {report}")
     if status:
-        _say("(The deliberately broken sample survey is refused above; that is expected.)")
+        say("(The deliberately broken sample survey is refused above; that is expected.)")
     return 0
 
 
@@ -266,109 +198,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
                                   stated_noise_mm=args.stated_noise_mm)
     except (ValueError, FileExistsError, NotImplementedError) as exc:
         raise TrackstiffError(f"synth: {exc}") from None
-    _say(f"wrote {folder} and {folder.parent / (folder.name + '.truth.json')}")
+    say(f"wrote {folder} and {folder.parent / (folder.name + '.truth.json')}")
     return 0
-
-
-def _published(warehouse: Path, survey_id: str) -> dict:
-    """The survey's manifest entry, or one line naming what is published."""
-    from pipeline.warehouse import read_manifest
-
-    surveys = read_manifest(warehouse)["surveys"]
-    if survey_id not in surveys:
-        known = ", ".join(sorted(surveys)[:10]) or "none"
-        raise TrackstiffError(f"survey {survey_id!r} is not published in {warehouse} "
-                              f"(published: {known})")
-    return surveys[survey_id]
-
-
-def cmd_compare(args: argparse.Namespace) -> int:
-    """Re-run the survey (cached steps skip) with the effects asked for, then print the model
-    against every measurement: RMSE per channel, the worst 100 m stretches, the history."""
-    import json
-
-    checks.published(args.warehouse, args.survey_id)
-    if args.effects is not None:
-        _check_options(args.inversion or "winkler", _effects(args.effects),
-                       _modules(args.effects_module))
-    from flows.survey import process_survey
-
-    entry = _published(args.warehouse, args.survey_id)
-    source = Path(entry["source_dir"])
-    if not (source / "survey.toml").exists():
-        raise TrackstiffError(f"{source}: the survey's folder is gone (published from there)")
-    work_root = args.warehouse.resolve() / "_work" / args.survey_id
-    last = work_root / entry["key"][:16] / "invert.json"
-    options = json.loads(last.read_text())["options"] if last.exists() else {}
-    effects = (_effects(args.effects) if args.effects is not None
-               else list(options.get("effects", [])))
-    modules = _modules(args.effects_module) or list(options.get("effect_modules", []))
-    inversion = args.inversion or options.get("inversion", "winkler")
-    _check_options(inversion, effects, modules)
-    state = process_survey(str(source), str(args.warehouse), inversion, effects,
-                           effect_modules=modules, return_state=True)
-    if state.is_failed():
-        print(f"trackstiff: {state.message}", file=sys.stderr)
-        return EXIT_FAILED
-    res = state.result()
-    cmp = json.loads((work_root / res["key"][:16] / "compare.json").read_text())
-    _print_compare(cmp, effects)
-    _record_lab(args.warehouse, args.survey_id, res["key"], "compare")
-    _print_change(args.warehouse, args.survey_id)
-    return 0
-
-
-def _print_change(warehouse: Path, survey_id: str) -> None:
-    """Previous against current RMSE per source and channel, beside the noise floor, from
-    the survey's lab history."""
-    import polars as pl
-
-    from pipeline.lab import history
-
-    hist = history.read(warehouse, survey_id)
-    if hist.damaged_lines:
-        _say(f"note: lab history lines {hist.damaged_lines} are damaged and left out")
-    previous, current = history.previous_and_current(hist)
-    if current is None or not current["sources"]:
-        return
-    table = history.change_table(previous, current)
-    what = (f"previous ({previous['kind']} {previous['created_at'][:19]}, effects "
-            f"{', '.join(previous.get('specs') or []) or 'none'})" if previous
-            else "no previous compare in the lab history")
-    _say(f"Against {what}:")
-    with pl.Config(tbl_rows=60, tbl_hide_dataframe_shape=True, float_precision=3,
-                   tbl_width_chars=140, fmt_str_lengths=40):
-        print(table)
-
-
-def _print_compare(cmp: dict, effects: list[str]) -> None:
-    import polars as pl
-
-    _say(f"{cmp['model_run_id']}: effects {', '.join(effects) or 'none (baseline)'}")
-    if not cmp["rmse_table"]:
-        _say("no extra measurements to compare with (no passes/ or validation/ runs)")
-        return
-    with pl.Config(tbl_rows=60, tbl_hide_dataframe_shape=True, float_precision=3,
-                   tbl_width_chars=120, fmt_str_lengths=40):
-        _say("RMSE per channel (measured - predicted):")
-        print(pl.DataFrame(cmp["rmse_table"]))
-        worst = pl.DataFrame(cmp["worst"])
-        if worst.height:
-            _say("Worst 100 m stretches (RMS of the residual over the channel's RMSE):")
-            print(worst.select(pl.exclude("feature_distance_m")))
-    for note in cmp["notes"]:
-        _say(f"note: {note}")
-
-
-def _survey_whole(warehouse: Path, survey_id: str) -> None:
-    """One line, before any work, if a published file of the survey is missing or cut."""
-    from pipeline.verify import verify
-
-    bad = [p for p in verify(warehouse, full=False) if p.survey_id == survey_id
-           and p.kind in ("missing", "damaged")]
-    if bad:
-        raise TrackstiffError(f"survey {survey_id!r}: {bad[0].line()}; run "
-                              "`trackstiff verify --repair`")
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -380,7 +211,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from pipeline.report import STEPS, ReportOptions, build_report, write_report
 
-    _survey_whole(args.warehouse, args.survey_id)
+    survey_whole(args.warehouse, args.survey_id)
     options = ReportOptions(n_worst=args.worst, seed_figures=not args.no_seed_figures,
                             dpi=args.dpi)
     with tqdm(total=len(STEPS), desc="report", unit="section", disable=args.quiet) as bar:
@@ -390,7 +221,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
         text = build_report(args.warehouse, args.survey_id, options=options, progress=progress)
     path = write_report(text, out)
-    _say(f"wrote {path} ({len(text) / 1e6:.1f} MB, self-contained: open it in any browser)")
+    say(f"wrote {path} ({len(text) / 1e6:.1f} MB, self-contained: open it in any browser)")
     return 0
 
 
@@ -402,42 +233,7 @@ def cmd_explore(args: argparse.Namespace) -> int:
     text = build_explorer(args.warehouse, args.survey_id,
                           progress=None if args.quiet else (lambda m: print(m, file=sys.stderr)))
     path = write_explorer(text, out)
-    _say(f"wrote {path} ({len(text) / 1e6:.1f} MB, offline: open it in any browser)")
-    return 0
-
-
-def cmd_verify(args: argparse.Namespace) -> int:
-    """Check every published file against the manifest; ``--repair`` fixes what it can."""
-    from pipeline.verify import repair, verify
-
-    t0 = time.perf_counter()
-    if args.repair:
-        rep = repair(args.warehouse, progress=_say)
-        for what, items in (("restored", rep.restored), ("rebuilt from raw inputs", rep.rebuilt),
-                            ("moved to _work/_foreign", rep.moved),
-                            ("snapshots dropped", rep.dropped)):
-            if items:
-                _say(f"{what}: {', '.join(items[:10])}{' ...' if len(items) > 10 else ''}")
-        problems = rep.remaining
-    else:
-        problems = verify(args.warehouse, full=not args.quick)
-    for p in problems[:20]:
-        _say(p.line())
-    state = "damaged" if problems else "whole"
-    _say(f"{args.warehouse}: {state}, {len(problems)} problem(s) "
-         f"({'quick' if args.quick else 'full'} check, {time.perf_counter() - t0:.1f} s)")
-    if problems:
-        print(f"trackstiff: {len(problems)} problem(s) in {args.warehouse}"
-              + ("" if args.repair else "; run `trackstiff verify --repair`"), file=sys.stderr)
-        return EXIT_FAILED
-    return 0
-
-
-def cmd_gc(args: argparse.Namespace) -> int:
-    """Apply the work-space bounds now (docs/reliability.md)."""
-    from pipeline.gc import gc
-
-    _say(gc(args.warehouse, snapshot_hours=args.snapshot_hours).line())
+    say(f"wrote {path} ({len(text) / 1e6:.1f} MB, offline: open it in any browser)")
     return 0
 
 
@@ -463,95 +259,6 @@ def cmd_sql(args: argparse.Namespace) -> int:
         except duckdb.Error as exc:
             raise TrackstiffError(f"SQL error: {str(exc).splitlines()[0]}") from None
     return 0
-
-
-def _diagnose_table(summary: dict) -> str:
-    """The diagnosis rows as a fixed-width text table (RMSEs in noise-floor units)."""
-    head = ("effect", "verdict", "red %", "CI low", "CI high", "before", "after", "params")
-    lines = [f"{head[0]:<17} {head[1]:<16} {head[2]:>7} {head[3]:>7} {head[4]:>7} "
-             f"{head[5]:>7} {head[6]:>7}  {head[7]}"]
-
-    def num(v: float | None) -> str:
-        return "-" if v is None else f"{v:.2f}" if abs(v) < 1e4 else f"{v:.3g}"
-
-    for r in summary["rows"]:
-        lines.append(f"{r['effect']:<17} {r['verdict']:<16} {num(r['reduction_pct']):>7} "
-                     f"{num(r['ci_low_pct']):>7} {num(r['ci_high_pct']):>7} "
-                     f"{num(r['heldout_rmse_before']):>7} {num(r['heldout_rmse_after']):>7}  "
-                     f"{r['params']}")
-        if r.get("note"):
-            lines.append(f"{'':<17} {r['note']}")
-    return "\n".join(lines)
-
-
-def cmd_diagnose(args: argparse.Namespace) -> int:
-    import json
-
-    tried = checks.candidates(args.candidates)
-    checks.published(args.warehouse, args.survey_id)
-    from pipeline.chain import ChainOptions, assemble_step, diagnose_step
-    from pipeline.warehouse import publish
-
-    warehouse = Path(args.warehouse).resolve()
-    entry = _published(warehouse, args.survey_id)
-    work = warehouse / "_work" / args.survey_id / entry["key"][:16]
-    if not (work / "compare.json").exists():
-        raise TrackstiffError(f"{work}: no compare of this survey's model run; re-run it with "
-                              "`trackstiff run --force`")
-    options = ChainOptions(**json.loads((work / "compare.json").read_text())["options"])
-    quiet = args.json or args.quiet
-    summary = diagnose_step(entry["source_dir"], work, options, seed=args.seed,
-                            candidates=tried,
-                            progress=None if quiet else (lambda m: print(m, file=sys.stderr)))
-    staged = assemble_step(entry["source_dir"], work, options)  # with derived/diagnosis
-    publish(warehouse, staged["survey_id"], staged["line_id"], staged["tables"],
-            key=staged["key"], content_sha256=staged["content_sha256"],
-            source_dir=staged["source_dir"])
-    from pipeline.lab import history
-
-    history.append(warehouse, args.survey_id, history.diagnose_record(summary))
-    if args.json:
-        out = {"survey_id": args.survey_id, "model_run_id": summary["model_run_id"],
-               "conclusion": summary["conclusion"], "candidates": summary["rows"],
-               "unexplained": summary["unexplained"], "located": summary["located"],
-               "steps": _steps_with_history(warehouse, args.survey_id, summary)}
-        sys.stdout.write(json.dumps(out, default=str) + "\n")
-        return 0
-    _say(f"{args.survey_id} ({summary['model_run_id']}, effects: "
-         f"{', '.join(summary['effects']) or 'none'}): {summary['conclusion']}")
-    f = summary["folds"]
-    _say(f"held out: {f['n_blocks']} blocks of {f['block_m']:.0f} m in {f['n_folds']} folds, "
-         f"{f['buffer_m']:.0f} m buffers; RMSE in noise-floor units (1 = at the floor); "
-         f"threshold {summary['settings']['threshold_pct']:g} %, Holm over the candidates")
-    _say(_diagnose_table(summary))
-    _say("noise floor: " + ", ".join(
-        f"{n['source'].split('/')[0]} {n['channel']} {n['noise_floor']:.3g} {n['unit']}"
-        for n in summary["noise_floor"]))
-    from pipeline.lab.structure import sentence
-
-    for entry in summary["unexplained"]:
-        _say(sentence(entry))
-    for effect, rec in summary.get("located", {}).items():
-        for v in rec.get("intervals", []):
-            what = ("survey.toml hint" if v.get("hint") else
-                    f"{v['length_m']:.0f} m, {v['rail']}, statistic {v['z']:.1f}, found "
-                    f"without {len(v['found_without'])} run/rail group(s)")
-            _say(f"{effect} located at mileposts {v['milepost_start']:.5f}-"
-                 f"{v['milepost_end']:.5f} ({what})")
-    _say(f"({summary['evaluations']} model evaluations in {summary['seconds']:.0f} s; rows in "
-         f"the diagnosis view of {args.warehouse})")
-    return 0
-
-
-def _steps_with_history(warehouse: Path, survey_id: str, summary: dict) -> dict:
-    """The staircase: this diagnosis's forward steps (held-out RMSE, noise-floor units) and
-    the survey's lab history of model runs (RMS per source, noise-floor units)."""
-    from pipeline.lab import history
-
-    hist = history.read(warehouse, survey_id)
-    return {"diagnosis": summary["steps"],
-            "history": history.staircase(hist).to_dicts(),
-            "damaged_history_lines": hist.damaged_lines}
 
 
 EFFECTS_HELP = ("effects to switch on, comma-separated: NAME or NAME:key=value,... (e.g. "

@@ -1,0 +1,50 @@
+"""What the command line's modules share: exit codes, the effect options' parsing and checks
+(before any heavy import), one printed line, and a published survey's manifest entry."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline.errors import TrackstiffError
+
+EXIT_USER_ERROR = 2
+EXIT_FAILED = 1
+
+
+def effect_specs(value: str | None) -> list[str]:
+    """``--effects`` as one spec per effect (``name:k=v,k=v`` keeps its commas)."""
+    from pipeline.effects import split_specs
+
+    return split_specs(value)
+
+
+def module_paths(values: list[str] | None) -> list[str]:
+    """``--effects-module`` values: files made absolute (flow tasks may run elsewhere)."""
+    return [str(Path(v).resolve()) if v.endswith(".py") or Path(v).exists() else v
+            for v in values or []]
+
+
+def check_options(inversion: str, effects: list[str], modules: list[str]) -> None:
+    """Unknown effects, bad parameters and broken effect modules stop here, in one line,
+    before Prefect, polars or the chain are imported (``trackstiff.checks``)."""
+    from pipeline.effects import make_effects
+
+    if inversion not in ("winkler", "cubic"):
+        raise TrackstiffError(f"--inversion {inversion!r}: choose winkler or cubic")
+    make_effects(effects, tuple(modules))
+
+
+def say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def manifest_entry(warehouse: Path, survey_id: str) -> dict:
+    """The survey's manifest entry, or one line naming what is published."""
+    from pipeline.warehouse import read_manifest
+
+    surveys = read_manifest(warehouse)["surveys"]
+    if survey_id not in surveys:
+        known = ", ".join(sorted(surveys)[:10]) or "none"
+        raise TrackstiffError(f"survey {survey_id!r} is not published in {warehouse} "
+                              f"(published: {known})")
+    return surveys[survey_id]
