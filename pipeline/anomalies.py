@@ -43,7 +43,13 @@ from schemas import warehouse as wh
 
 DEFAULT_THRESHOLDS = Path(__file__).with_name("thresholds.toml")
 BIN_M = 10.0  # the STIFFNESS_10M grid
-U_STIFF_MPA = 200.0  # a bin stiffer than the inversion's range (null u, yr <= 0) counts as this
+# A 10 m bin outside the inversion's range (null u) counts, for soft track, as the range's edge
+# on its side: stiffer than 200 MPa as 200, softer than 1 MPa as 1 (never as missing).
+U_STIFF_MPA = 200.0
+U_SOFT_MPA = 1.0
+# The samples the transition detector uses: out-of-range ones (null u and KE) are ignored, as
+# dropouts are; outside_tags ones are fine, only their mileposts are extrapolated.
+TRANSITION_QUALITY = ("ok", "outside_tags")
 # structures are named before curves when about equally near (see nearest_feature)
 KIND_PRIORITY = {"switch": 0, "road_crossing": 0, "bridge": 0, "other": 1, "curve": 2}
 _KEYS = ["survey_id", "line_id"]
@@ -391,7 +397,7 @@ def _finish(st: pl.DataFrame, kind: str, unit: str, medium: float, high: float,
 
 
 def _is_binned(columns: list[str]) -> bool:
-    return "milepost_start" in columns and "quality" not in columns
+    return "milepost_start" in columns
 
 
 def _bins_from_samples(stiffness: pl.DataFrame) -> pl.DataFrame:
@@ -414,10 +420,7 @@ def _complete_bins(binned: pl.DataFrame) -> pl.DataFrame:
             .median().over(keys))
     else:
         binned = binned.with_columns(offset=pl.lit(0.0))
-    if "yr_mm" in binned.columns:  # null u with yr <= 0: stiffer than the table, not missing
-        binned = binned.with_columns(
-            u_MPa=pl.when(pl.col("u_MPa").is_null() & (pl.col("yr_mm") <= 0))
-            .then(pl.lit(U_STIFF_MPA)).otherwise(pl.col("u_MPa")))
+    binned = binned.with_columns(u_MPa=_censored_u(binned.columns))
     grid = binned.group_by(keys).agg(
         bin=pl.int_ranges(pl.col("bin").min(), pl.col("bin").max() + 1).first(),
         offset=pl.col("offset").first()).explode("bin")
@@ -425,6 +428,20 @@ def _complete_bins(binned: pl.DataFrame) -> pl.DataFrame:
         .sort([*keys, "bin"]).with_columns(
             s_m=(pl.col("bin").cast(pl.Float64) + 0.5) * BIN_M + pl.col("offset")) \
         .drop("offset")
+
+
+def _censored_u(columns: list[str]) -> pl.Expr:
+    """A bin's u for soft track: out of range (null u) at the range's edge on its side (the
+    bin's ``quality``; without one, yr <= 0 marks a bin stiffer than the table)."""
+    u = pl.col("u_MPa")
+    if "quality" in columns:
+        return (pl.when(u.is_null() & (pl.col("quality") == "below_range")).then(U_STIFF_MPA)
+                .when(u.is_null() & (pl.col("quality") == "above_range")).then(U_SOFT_MPA)
+                .otherwise(u).alias("u_MPa"))
+    if "yr_mm" in columns:
+        return pl.when(u.is_null() & (pl.col("yr_mm") <= 0)).then(U_STIFF_MPA).otherwise(u) \
+            .alias("u_MPa")
+    return u
 
 
 def _soft_track(bins: pl.DataFrame, th: Thresholds) -> pl.DataFrame:
@@ -455,23 +472,14 @@ def _soft_track(bins: pl.DataFrame, th: Thresholds) -> pl.DataFrame:
 
 def _transitions(stiffness: pl.DataFrame, th: Thresholds) -> pl.DataFrame:
     """Ratio of the median KE over ``window`` m on either side of each sample (``gap`` m
-    apart) per rail. Samples stiffer than the inversion's range (null KE, ``below_range``)
-    count as the rail's stiffest value, so a deck's medians are not biased soft."""
+    apart) per rail. Null KE (samples out of the inversion's range, bins without a value) is
+    skipped by the medians: such a sample has no KE to compare."""
     c = th.stiffness_transition
     keys = [*_KEYS, "rail"]
-    need = [*keys, "milepost", "KE_kN_per_mm",
-            "quality" if "quality" in stiffness.columns else "yr_mm"]
     # categorical keys: 4 bytes a row instead of a string view, for millions of rows
-    df = stiffness.select(need).with_columns(
+    df = stiffness.select(*keys, "milepost", "KE_kN_per_mm").with_columns(
         pl.col(keys).cast(pl.Categorical), s_m=pl.col("milepost") * M_PER_MI
-    ).sort([*keys, "s_m"])
-    if "quality" in df.columns:
-        stiff = pl.col("KE_kN_per_mm").is_null() & (pl.col("quality") == "below_range")
-    else:  # binned: yr <= 0 means stiffer than the table
-        stiff = pl.col("KE_kN_per_mm").is_null() & (pl.col("yr_mm") <= 0)
-    df = df.with_columns(
-        ke=pl.when(stiff).then(pl.col("KE_kN_per_mm").max().over(keys))
-        .otherwise(pl.col("KE_kN_per_mm")))
+    ).sort([*keys, "s_m"]).with_columns(ke=pl.col("KE_kN_per_mm"))
     ds = _spacing_m(df)
     if ds is None:
         return pl.DataFrame()
@@ -511,7 +519,7 @@ def stiffness_anomalies_polars(stiffness: pl.DataFrame, features: pl.DataFrame |
         per_sample = _bins_as_samples(stiffness, bins)
     else:
         bins = _complete_bins(binned if binned is not None else _bins_from_samples(stiffness))
-        per_sample = stiffness.filter(pl.col("quality") != "dropout")
+        per_sample = stiffness.filter(pl.col("quality").is_in(TRANSITION_QUALITY))
     soft = _soft_track(bins, thresholds)
     trans = _transitions(per_sample, thresholds)
     return _stiffness_rows(soft, trans, features, thresholds, model_run_id)
@@ -925,65 +933,34 @@ def _shifted(a: np.ndarray, lo: int, hi: int) -> np.ndarray:
 
 
 def _transition_query(columns: list[str]):
-    """Per-sample rows for the transition detector: keys, ``s_m`` (m), ``ke`` (kN/mm) and
-    ``stiff`` (stiffer than the inversion's range: null KE, below_range or yr <= 0)."""
-    if "quality" in columns:
-        keep = pl.col("quality") != "dropout"
-        stiff = pl.col("KE_kN_per_mm").is_null() & (pl.col("quality") == "below_range")
-    else:  # bins as samples: yr <= 0 means stiffer than the table
-        keep = pl.lit(True)
-        stiff = pl.col("KE_kN_per_mm").is_null() & (pl.col("yr_mm") <= 0)
+    """Per-sample rows for the transition detector: keys, ``s_m`` (m) and ``ke`` (kN/mm);
+    the samples of ``TRANSITION_QUALITY`` only (bins as samples: all, null KE skipped)."""
+    keep = pl.col("quality").is_in(TRANSITION_QUALITY) if "quality" in columns else pl.lit(True)
     return lambda lf, read: lf.filter(keep).select(
         pl.col(read).cast(pl.Categorical), s_m=pl.col("milepost") * M_PER_MI,
-        ke="KE_kN_per_mm", stiff=stiff)
+        ke="KE_kN_per_mm")
 
 
 def _transitions_fast(source: Source, th: Thresholds, *, chunk_rows: int = CHUNK_ROWS
                       ) -> pl.DataFrame:
     """``_transitions`` streamed: the same runs, from slices of ``chunk_rows`` rows.
 
-    The window lengths in samples come from the median spacing, and samples stiffer than
-    the range count as their rail's largest KE: both known only at the end. One pass
-    (``_transitions_one_pass``) guesses them (the first samples' spacing, the row groups'
-    statistics) and checks the guess as it reads; when it does not hold, two passes
-    (``_transitions_two_pass``) find them first."""
+    The window lengths in samples come from the median spacing, known only at the end. One
+    pass (``_transitions_one_pass``) guesses it from the first samples' spacing and checks
+    the guess as it reads; when it does not hold, two passes (``_transitions_two_pass``) find
+    it first."""
     c = th.stiffness_transition
     keys = [*_KEYS, "rail"]
     columns = (source.columns if isinstance(source, pl.DataFrame)
                else pl.scan_parquet(source).collect_schema().names())
     query = _transition_query(columns)
-    runs = _transitions_one_pass(source, query, keys, chunk_rows, c,
-                                 _ke_max_hint(source, query, keys))
+    runs = _transitions_one_pass(source, query, keys, chunk_rows, c)
     if runs is None:
         runs = _transitions_two_pass(source, query, keys, chunk_rows, c)
     if not runs:
         return pl.DataFrame()
     return _merge_runs(pl.concat([_runs_frame(dict(zip(keys, k, strict=True)), r)
                                   for k, r in sorted(runs.items())]), c.merge_gap.value)
-
-
-def _ke_max_hint(source: Source, query, keys: list[str]) -> dict[tuple, float]:
-    """Each rail's largest KE before its samples are read: a frame's exactly; a parquet
-    file's from the statistics of row groups that hold one rail (the pass checks it)."""
-    if isinstance(source, pl.DataFrame):
-        agg = query(source.lazy(), keys).group_by(keys).agg(pl.col("ke").max()).collect()
-        return {tuple(r[:-1]): r[-1] for r in agg.rows() if r[-1] is not None}
-    hint: dict[tuple, float] = {}
-    for path in [source] if isinstance(source, str | Path) else source:
-        meta = pq.ParquetFile(path).metadata
-        names = meta.schema.names
-        if "KE_kN_per_mm" not in names:
-            return {}
-        i = names.index("KE_kN_per_mm")
-        for g in range(meta.num_row_groups):
-            const = _constant_columns(meta, range(g, g + 1), keys)
-            st = meta.row_group(g).column(i).statistics
-            if len(const) < len(keys):
-                return {}  # rails share row groups: no hint
-            if st is not None and st.has_min_max:
-                key = tuple(const[k] for k in keys)
-                hint[key] = max(hint.get(key, st.max), st.max)
-    return hint
 
 
 def _spacing_guess(s_m: np.ndarray, c: StiffnessTransition) -> tuple[int, int, float, float]:
@@ -1001,11 +978,10 @@ def _spacing_guess(s_m: np.ndarray, c: StiffnessTransition) -> tuple[int, int, f
 
 
 def _transitions_one_pass(source: Source, query, keys: list[str], chunk_rows: int,
-                          c: StiffnessTransition, hint: dict[tuple, float]
-                          ) -> dict[tuple, dict] | None:
-    """Runs per rail in one pass, with the window lengths of the first samples' spacing and
-    ``hint``'s largest KE; None when either turns out other than the whole survey's (or a
-    rail's samples are not in order of position)."""
+                          c: StiffnessTransition) -> dict[tuple, dict] | None:
+    """Runs per rail in one pass, with the window lengths of the first samples' spacing;
+    None when that turns out other than the whole survey's (or a rail's samples are not in
+    order of position)."""
     guess = None
     series: dict[tuple, _TransitionSeries] = {}
     st: dict[tuple, dict] = {}
@@ -1017,8 +993,7 @@ def _transitions_one_pass(source: Source, query, keys: list[str], chunk_rows: in
                 guess = _spacing_guess(s, c)
             x = st.get(key)
             if x is None:
-                x = st[key] = {"last": None, "steps": 0, "below": 0, "above": 0,
-                               "ke_max": None, "lo": s[0]}
+                x = st[key] = {"last": None, "steps": 0, "below": 0, "above": 0, "lo": s[0]}
                 series[key] = _TransitionSeries(guess[0], guess[1], c.ratio_min.value)
             step = np.diff(s if x["last"] is None else np.concatenate([[x["last"]], s]))
             if step.size and step.min() < 0:
@@ -1027,13 +1002,7 @@ def _transitions_one_pass(source: Source, query, keys: list[str], chunk_rows: in
             x["below"] += int(np.count_nonzero(step <= guess[2]))
             x["above"] += int(np.count_nonzero(step >= guess[3]))
             x["last"] = s[-1]
-            part = pl.DataFrame({col: _take(batch[col], rows) for col in ("ke", "stiff")})
-            mx = part["ke"].max()
-            if mx is not None:
-                x["ke_max"] = mx if x["ke_max"] is None else max(x["ke_max"], mx)
-            if part["stiff"].any() and key not in hint:
-                return None
-            series[key].feed(s, _filled(part, hint.get(key)))
+            series[key].feed(s, _take(batch["ke"], rows))
     order = sorted(st)
     between = _series_steps([(st[k]["lo"], st[k]["last"]) for k in order])
     total = sum(st[k]["steps"] for k in order) + between.size
@@ -1044,24 +1013,15 @@ def _transitions_one_pass(source: Source, query, keys: list[str], chunk_rows: in
     # the median lies between the middle steps: inside the interval when they do
     if below > (total - 1) // 2 or above > total - 1 - total // 2:
         return None
-    if any(k in hint and st[k]["ke_max"] != hint[k] for k in order):
-        return None  # (a rail without stiff samples never used its hint)
     for k in order:
         series[k].feed(np.empty(0), pl.Series("ke", [], dtype=pl.Float64), final=True)
     return {k: series[k].runs() for k in order}
 
 
-def _filled(part: pl.DataFrame, ke_max: float | None) -> pl.Series:
-    """``ke`` with the samples stiffer than the range (``stiff``) at the rail's ``ke_max``."""
-    top = pl.lit(ke_max, dtype=part["ke"].dtype)
-    return part.select(pl.when(pl.col("stiff")).then(top).otherwise(pl.col("ke"))
-                       .alias("ke"))["ke"]
-
-
 def _transitions_two_pass(source: Source, query, keys: list[str], chunk_rows: int,
                           c: StiffnessTransition) -> dict[tuple, dict]:
     """Runs per rail in two passes. First: per rail, the steps between consecutive samples
-    (their median: the window lengths in samples), the largest KE and whether the samples
+    (their median: the window lengths in samples) and whether the samples
     come in order of position, or in reverse (a survey run towards lower mileposts). Then
     the windows, a piece at a time (``_TransitionSeries``): the slices in order for rails
     in order, last to first for rails in reverse. A rail in neither order is read whole and
@@ -1073,19 +1033,16 @@ def _transitions_two_pass(source: Source, query, keys: list[str], chunk_rows: in
             s = _take(s_all, rows)
             st = stats.get(key)
             if st is None:
-                st = stats[key] = {"last": None, "up": True, "down": True, "ke_max": None,
+                st = stats[key] = {"last": None, "up": True, "down": True,
                                    "steps": _NO_COUNTS, "lo": s.min(), "hi": s.max()}
             step = np.diff(s if st["last"] is None else np.concatenate([[st["last"]], s]))
             st["up"] &= bool(np.all(step >= 0))
             st["down"] &= bool(np.all(step <= 0))
             st["steps"] = _add_counts(st["steps"], np.abs(step))
             st["last"], st["lo"], st["hi"] = s[-1], min(st["lo"], s.min()), max(st["hi"], s.max())
-            mx = _take(batch["ke"], rows).max()
-            if mx is not None:
-                st["ke_max"] = mx if st["ke_max"] is None else max(st["ke_max"], mx)
     whole = {}
     for key in [k for k, st in stats.items() if not (st["up"] or st["down"])]:  # rare
-        df = pl.concat([pl.DataFrame({col: _take(b[col], r) for col in ("s_m", "ke", "stiff")})
+        df = pl.concat([pl.DataFrame({col: _take(b[col], r) for col in ("s_m", "ke")})
                         for b, const in _batches(source, query, keys, chunk_rows)
                         for k, r in _pieces(b, keys, const).items() if k == key]).sort("s_m")
         stats[key]["steps"] = _add_counts(_NO_COUNTS, np.abs(np.diff(df["s_m"].to_numpy())))
@@ -1110,14 +1067,13 @@ def _transitions_two_pass(source: Source, query, keys: list[str], chunk_rows: in
                 if key not in todo:
                     continue
                 s = _take(s_all, rows)
-                part = pl.DataFrame({col: _take(batch[col], rows) for col in ("ke", "stiff")})
+                ke = _take(batch["ke"], rows)
                 if backwards:  # in order of position
-                    s, part = s[::-1], part.reverse()
-                series[key].feed(s, _filled(part, stats[key]["ke_max"]))
+                    s, ke = s[::-1], ke.reverse()
+                series[key].feed(s, ke)
     for key in order:
         if key in whole:
-            series[key].feed(whole[key]["s_m"].to_numpy(),
-                             _filled(whole[key], stats[key]["ke_max"]), final=True)
+            series[key].feed(whole[key]["s_m"].to_numpy(), whole[key]["ke"], final=True)
         else:
             series[key].feed(np.empty(0), pl.Series("ke", [], dtype=pl.Float64), final=True)
     return {k: series[k].runs() for k in order}
@@ -1127,8 +1083,9 @@ def _complete_bins_fast(binned: pl.DataFrame) -> pl.DataFrame:
     """``_complete_bins`` per rail with numpy (the polars joins hold several copies of a long
     survey's bins): the same frame. Bins that share an index go the polars way."""
     keys = [*_KEYS, "rail"]
-    binned = binned.select(*keys, *[c for c in ("bin", "milepost_start", "u_MPa", "yr_mm")
-                                    if c in binned.columns])
+    binned = binned.select(*keys, *[c for c in ("bin", "milepost_start", "u_MPa", "yr_mm",
+                                                "quality") if c in binned.columns])
+    binned = binned.with_columns(_censored_u(binned.columns))
     frames = []
     for key, part in sorted(binned.partition_by(keys, as_dict=True, include_key=False).items()):
         u = part["u_MPa"].to_numpy().astype(float)  # nulls to NaN
@@ -1138,9 +1095,6 @@ def _complete_bins_fast(binned: pl.DataFrame) -> pl.DataFrame:
             s0 = part["milepost_start"].to_numpy() * M_PER_MI
             k = np.round(s0 / BIN_M).astype(np.int64)
             offset = _median(s0 - k * BIN_M)
-        if "yr_mm" in part.columns:  # null u with yr <= 0: stiffer than the table
-            yr = part["yr_mm"].to_numpy().astype(float)
-            u = np.where(np.isnan(u) & (yr <= 0), U_STIFF_MPA, u)
         grid = np.arange(k.min(), k.max() + 1)
         if np.bincount(k - grid[0]).max() > 1:
             return _complete_bins(binned)

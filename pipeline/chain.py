@@ -30,7 +30,12 @@ from pipeline.effects import make_effects
 from pipeline.errors import SurveyError
 from pipeline.ingest import ingest_csv
 from pipeline.provenance import code_sha256
-from pipeline.stiffness.invert import QUALITY_NAMES, make_inversion
+from pipeline.stiffness.invert import (
+    Q_ABOVE_RANGE,
+    Q_BELOW_RANGE,
+    QUALITY_NAMES,
+    make_inversion,
+)
 from pipeline.survey import M_PER_MI, SurveyFolder, content_sha256, open_survey
 from pipeline.vehicle.params import read_vehicle_toml
 from schemas import raw
@@ -317,7 +322,7 @@ def _tag_rows(run: str, tags: pl.DataFrame, fit: align.TagFit) -> pl.DataFrame:
     rows = tags.select("tag_id", "t_s", "odometer_m", "milepost").with_columns(
         run=pl.lit(run),
         status=pl.Series(fit.status.astype(str)),
-        residual_m=pl.Series(fit.residual_m),
+        residual_m=pl.Series(fit.residual_m, nan_to_null=True),
     )
     if fit.missing:
         miss = pl.DataFrame(fit.missing).with_columns(
@@ -646,6 +651,7 @@ def _invert_rail(d: pl.DataFrame, rail: str, cfg, inv, effects, ctx) -> pl.DataF
     u, KE = res.u_MPa, res.KE_kN_per_mm
     for effect in effects:  # effects that change the basin itself (void)
         u, KE = effect.adjust_inversion(ctx, rail, yr, P, u, KE)
+    u, KE = in_range_only(res.quality, u, KE)
     code = np.where((res.quality == QUALITY_NAMES.index("ok")) & ~d["inside_tags"].to_numpy(),
                     len(QUALITY_NAMES), res.quality)  # ok but extrapolated: outside_tags
     return d.select(
@@ -694,14 +700,26 @@ def average_bins(sums: list[pl.DataFrame], inv, ids: dict[str, str],
         .then(pl.col("KE_sum") / pl.col("KE_n")),
     )
     res = inv.predict(binned["yr_mm"].to_numpy(), binned["P_kN"].to_numpy())
+    u, KE = in_range_only(res.quality, res.u_MPa, res.KE_kN_per_mm)
     start = binned["bin"].cast(pl.Float64) * bin_m / M_PER_MI
     return binned.with_columns(
         milepost_start=start,
         milepost_end=start + bin_m / M_PER_MI,
         milepost=start + 0.5 * bin_m / M_PER_MI,
-        u_MPa=res.u_MPa,
-        KE_kN_per_mm=res.KE_kN_per_mm,
+        u_MPa=u,
+        KE_kN_per_mm=KE,
+        quality=pl.Series(QUALITY_NAMES).gather(res.quality.astype(np.int64)),
     ).with_columns(pl.col("u_MPa", "KE_kN_per_mm").fill_nan(None))
+
+
+def in_range_only(quality: np.ndarray, u_MPa: np.ndarray,
+                  KE_kN_per_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """u (MPa) and KE (kN/mm) with NaN (published as null) wherever the inversion's quality
+    code is out of range (``below_range``, ``above_range``): beyond the nominal u range a
+    value is the table's power-law extrapolation of a yr within the sensor's noise of 0 (or
+    of H), up to 1e6 kN/mm, not a measurement. The rows keep their quality, which says why."""
+    out = np.isin(quality, (Q_BELOW_RANGE, Q_ABOVE_RANGE))
+    return np.where(out, np.nan, u_MPa), np.where(out, np.nan, KE_kN_per_mm)
 
 
 # ------------------------------------------------------------------------------ simulate
@@ -1153,7 +1171,7 @@ def anomalies_step(survey_dir: str | Path, work_dir: str | Path, options: ChainO
     features = pl.read_parquet(feat_path) if feat_path.exists() else None
     binned = pl.read_parquet(work / "derived" / "stiffness_10m.parquet",  # what soft track needs
                              columns=["survey_id", "line_id", "rail", "milepost_start",
-                                      "u_MPa", "yr_mm"])
+                                      "u_MPa", "yr_mm", "quality"])
     parts = [stiffness_anomalies(work / "derived" / "stiffness.parquet", features, thresholds,
                                  model_run_id=inv["model_run_id"], binned=binned)]
     del binned

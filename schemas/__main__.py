@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from schemas import Table
 from schemas.raw import RAW_TABLES
 from schemas.warehouse import WAREHOUSE_TABLES
 
@@ -20,14 +21,35 @@ def render() -> str:
     ]
     for table in RAW_TABLES.values():
         parts.append(table.markdown())
-        bounds = [f"`{c.name}` in [{c.min}, {c.max}]" for c in table.columns
-                  if c.min is not None or c.max is not None]
-        if bounds:
-            parts.append("Bounds: " + ", ".join(bounds) + ".\n")
+        parts.extend(bounds(table))
     parts.append("## Warehouse views (outputs.md)\n")
+    parts.append("Bounds are physical: no published value lies outside them (tests/test_bounds.py "
+                 "checks every view of a published survey, and that no float is NaN or "
+                 "infinite; a value that cannot be given is null).\n")
     for name, table in WAREHOUSE_TABLES.items():
         parts.append(table.markdown().replace(f"### `{table.name}`", f"### view `{name}`"))
+        parts.extend(bounds(table))
     return "\n".join(parts)
+
+
+def _num(v: float) -> str:
+    return f"{v:g}"
+
+
+def bounds(table: Table) -> list[str]:
+    """The table's bounds as one sentence (none if it has none)."""
+    out = []
+    for c in table.columns:
+        unit = f" {c.unit}" if c.unit and c.unit not in ("1",) else ""
+        if c.min is not None and c.max is not None:
+            out.append(f"`{c.name}` in [{_num(c.min)}, {_num(c.max)}]{unit}")
+        elif c.min is not None:
+            out.append(f"`{c.name}` >= {_num(c.min)}{unit}")
+        elif c.max is not None:
+            out.append(f"`{c.name}` <= {_num(c.max)}{unit}")
+    if table.extra.get("bounds"):
+        out.append(table.extra["bounds"])
+    return ["Bounds: " + "; ".join(out) + ".\n"] if out else []
 
 
 def main() -> int:

@@ -233,7 +233,7 @@ def test_transition_edges_of_a_panel_are_found_at_the_edges(th):
     assert (lo[0] <= 300.0 <= hi[0]) and (lo[1] <= 320.0 <= hi[1])
     assert np.all(hi - lo <= 2 * th.stiffness_transition.window.value)
     # the worst ratio is the panel's 2.5; the median of 24 samples with 10 % noise is within
-    # a few per cent, and the below_range samples (the rail's stiffest) do not bias it soft
+    # a few per cent; the below_range samples (no KE) are skipped by the medians
     np.testing.assert_allclose(tr["value"].to_numpy(), 2.5, rtol=0.12)
     assert tr["severity"].to_list() == ["medium", "medium"]
     assert tr["rail"].to_list() == ["both", "both"]
@@ -546,8 +546,8 @@ def test_fast_stiffness_route_equals_the_polars_route(th, tmp_path, monkeypatch)
     assert set(old["kind"]) == {"soft_track", "stiffness_transition"}
     assert old.filter(pl.col("kind") == "stiffness_transition").height >= 10
     _same_rows(stiffness_anomalies(st, feats, th, model_run_id="inv-1"), old)
-    # streamed from parquet in slices much shorter than a rail: windows, the median spacing,
-    # the rail's largest KE and runs all cross slice edges. As the chain writes it (a rail per
+    # streamed from parquet in slices much shorter than a rail: windows, the median spacing
+    # and runs all cross slice edges. As the chain writes it (a rail per
     # row group): one pass. Rail R stored backwards (a run towards lower mileposts: read last
     # slice first), then shuffled (read whole, sorted): two passes.
     left, right = st.filter(pl.col("rail") == "L"), st.filter(pl.col("rail") == "R")
@@ -556,21 +556,11 @@ def test_fast_stiffness_route_equals_the_polars_route(th, tmp_path, monkeypatch)
     _same_rows(stiffness_anomalies(tmp_path / "aligned.parquet", feats, th,
                                    model_run_id="inv-1", chunk_rows=1700), old)
     assert not two_pass
-    # a dropout carrying a KE above the rail's others: the file's statistics mislead the
-    # guess of the rail's largest KE (dropouts do not count); the pass must notice
-    first_drop = left["quality"].to_list().index("dropout")
-    odd = left.with_columns(KE_kN_per_mm=pl.when(pl.int_range(pl.len()) == first_drop)
-                            .then(999.0).otherwise(pl.col("KE_kN_per_mm")))
-    pl.concat([odd, right]).write_parquet(tmp_path / "odd.parquet",
-                                          row_group_size=left.height // 4)
-    _same_rows(stiffness_anomalies(tmp_path / "odd.parquet", feats, th, model_run_id="inv-1",
-                                   chunk_rows=1700), old)
-    assert len(two_pass) == 1
     path = tmp_path / "stiffness.parquet"
     pl.concat([left, right[::-1]]).write_parquet(path, row_group_size=2500)
     _same_rows(stiffness_anomalies(path, feats, th, model_run_id="inv-1", chunk_rows=1700),
                old)
-    assert len(two_pass) == 2
+    assert len(two_pass) == 1
     pl.concat([right.sample(fraction=1.0, shuffle=True, seed=1), left]) \
         .write_parquet(tmp_path / "shuffled.parquet", row_group_size=2500)
     _same_rows(stiffness_anomalies(tmp_path / "shuffled.parquet", feats, th,
