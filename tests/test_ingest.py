@@ -16,6 +16,7 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 import pytest
+from polars.testing import assert_frame_equal
 
 import pipeline.ingest as ingest
 from pipeline.errors import SurveyError
@@ -129,13 +130,59 @@ def test_existing_outputs_survive_a_failed_ingest(tmp_path):
                                                                     "valid.parquet"]
 
 
-def test_not_utf8_names_line_and_column(tmp_path):
+def _run_bytes(tmp_path: Path, name: str, data: bytes, table=DEFLECTION, **kw):
+    (tmp_path / name).write_bytes(data)
+    res = ingest_csv(tmp_path / name, table, tmp_path / "out" / "valid.parquet",
+                     tmp_path / "out" / "rejected.parquet", display_name=name, **kw)
+    return res, pl.read_parquet(res.valid_path), pl.read_parquet(res.rejected_path)
+
+
+def test_a_line_that_is_not_utf8_is_quarantined_with_its_line_and_column(tmp_path):
     data = ("milepost_start,milepost_end,kind,name\n1.0,1.1,switch,SW-1\n"
-            "1.2,1.3,bridge,Caf\xe9 bridge\n").encode("latin-1")
-    err = _error(tmp_path, "features.csv", data, table=FEATURES)
-    assert (err.row, err.column) == (3, "name") and "not UTF-8" in err.message
-    err = _error(tmp_path, "features.csv", "milepost_start,kind\n".encode("utf-16"), FEATURES)
+            "1.2,1.3,bridge,Caf\xe9 bridge\n1.4,1.5,curve,C-1\n").encode("latin-1")
+    res, valid, rej = _run_bytes(tmp_path, "features.csv", data, table=FEATURES)
+    assert valid["name"].to_list() == ["SW-1", "C-1"]
+    assert rej.select("row", "column", "reason").rows() == [
+        (3, "name", "not UTF-8 text (byte 0xe9); save the file as UTF-8")]
+    assert json.loads(rej["raw"][0]) == {"_text": "1.2,1.3,bridge,Caf\\xe9 bridge"}
+    (tmp_path / "u16").mkdir()
+    err = _error(tmp_path / "u16", "features.csv", "milepost_start,kind\n".encode("utf-16"),
+                 FEATURES)
     assert "UTF-16" in err.message
+
+
+@pytest.mark.parametrize("batch_rows", [1_000_000, 3])
+def test_garbage_appended_to_a_file_is_its_own_rejected_line(tmp_path, batch_rows):
+    """80 random bytes as a last line used to refuse the whole file, at a wrong line, with the
+    bytes in the message."""
+    rows = _good_rows(60)
+    rng = np.random.default_rng(1)
+    junk = bytes(b for b in rng.integers(0, 256, 80).tolist() if b not in (10, 13))
+    data = ("\n".join([HEADER, *rows]) + "\n").encode() + junk + b"\n"
+    res, valid, rej = _run_bytes(tmp_path, "deflection.csv", data, batch_rows=batch_rows)
+    assert (res.n_rows_in, res.n_valid) == (61, 60)
+    assert rej["row"].to_list() == [62]
+    assert rej["reason"][0].startswith("not UTF-8 text (byte 0x")
+
+
+def test_a_quoted_newline_quarantines_its_lines_at_the_right_line(tmp_path):
+    text = ("milepost_start,milepost_end,kind,name\n1.0,1.1,switch,SW-1\n"
+            '1.2,1.3,bridge,"BR-1\nnorth end"\n1.4,1.5,curve,C-1\n1.6,1.7,other,"open\n')
+    res, valid, rej = _run(tmp_path, "features.csv", text, table=FEATURES)
+    assert valid["name"].to_list() == ["SW-1", "C-1"]
+    assert rej.select("row", "reason").rows() == [
+        (3, "a quoted field starts here and ends on line 4 (a newline inside quotes: one "
+            "record per line is needed)"),
+        (4, "inside the quoted field that starts on line 3"),
+        (6, "a quoted field starts here and is never closed (a newline inside quotes: one "
+            "record per line is needed)")]
+
+
+def test_cr_only_line_ends_name_the_file(tmp_path):
+    text = "\r".join([HEADER, *_good_rows(5)]) + "\r"
+    err = _error(tmp_path, "deflection.csv", text.encode())
+    assert str(err) == ("deflection.csv, line 1: has CR-only line ends (old Mac style); save "
+                        "it with LF or CRLF line ends")
 
 
 # ------------------------------------------------------------------------------ rows
@@ -156,7 +203,7 @@ def test_non_numeric_value_is_quarantined_with_line_and_column(tmp_path):
 
 
 def test_time_going_backwards(tmp_path):
-    rows = _good_rows(6)
+    rows = _good_rows(40)
     rows[3] = "0.015" + rows[3][4:]  # line 5: after 0.02 on line 4
     rows[4] = "0.02" + rows[4][4:]  # line 6: repeats line 4's time
     res, valid, rej = _run(tmp_path, "deflection.csv", "\n".join([HEADER, *rows]) + "\n")
@@ -165,7 +212,44 @@ def test_time_going_backwards(tmp_path):
         "t_s 0.015 is not after 0.02 on line 4, the previous valid row (time going backwards)",
         "t_s 0.02 is not after 0.02 on line 4, the previous valid row (time repeated)",
     ]
-    assert valid["t_s"].to_list() == pytest.approx([0.0, 0.01, 0.02, 0.05])
+    assert valid["t_s"].to_list()[:4] == pytest.approx([0.0, 0.01, 0.02, 0.05])
+
+
+def test_a_time_glitch_is_quarantined_alone(tmp_path):
+    """One t_s of 99999 used to reject every row after it (none comes later): now that row
+    only, whichever way the file is cut into chunks."""
+    rows = _good_rows(300)
+    rows[99] = "99999" + rows[99][4:]  # line 101: jumps ahead, the next rows come back
+    rows[199] = "0.5" + rows[199][4:]  # line 201: drops back, the next rows go on
+    rows[250], rows[251] = "88888" + rows[250][4:], "88888.5" + rows[251][4:]  # a burst of two
+    text = "\n".join([HEADER, *rows]) + "\n"
+    outs = [_run(tmp_path, "deflection.csv", text, batch_rows=b) for b in (1_000_000, 7, 1)]
+    for res, valid, rej in outs:
+        assert rej.select("row", "column").rows() == [(101, "t_s"), (201, "t_s"), (252, "t_s"),
+                                                      (253, "t_s")]
+        assert rej["reason"][0] == ("t_s 99999 is later than the rows after it (a glitch: time "
+                                    "jumps ahead and back; the rows around it are kept)")
+        assert rej["reason"][1] == ("t_s 0.5 is earlier than the rows before it (a glitch: "
+                                    "time drops and comes back; the rows around it are kept)")
+        assert res.n_valid == 296
+        assert (np.diff(valid["t_s"].to_numpy()) > 0).all()
+        assert_frame_equal(valid, outs[0][1])
+
+
+def test_a_glitch_on_the_first_or_last_row(tmp_path):
+    rows = _good_rows(40)
+    rows[0] = "99999" + rows[0][4:]  # line 2: the whole file used to be refused
+    rows[-1] = "0.001" + rows[-1][4:]  # the last line drops back: nothing after it to judge
+    res, valid, rej = _run(tmp_path, "deflection.csv", "\n".join([HEADER, *rows]) + "\n")
+    assert rej["row"].to_list() == [2, 41]
+    assert "glitch" in rej["reason"][0] and "glitch" in rej["reason"][1]
+
+
+def test_a_clock_reset_still_rejects_what_comes_before_the_last_valid_time(tmp_path):
+    rows = _good_rows(100) + _good_rows(100)  # the clock starts again at 0 on line 102
+    res, valid, rej = _run(tmp_path, "deflection.csv", "\n".join([HEADER, *rows]) + "\n")
+    assert res.n_valid + res.n_rejected == 200 and res.n_rejected >= 99
+    assert (np.diff(valid["t_s"].to_numpy()) > 0).all()
 
 
 def test_several_problems_one_record_first_column_all_reasons(tmp_path):
@@ -257,11 +341,17 @@ def test_quoted_fields_crlf_and_bom(tmp_path):
 
 
 def _reference(lines: list[str], table) -> tuple[list[int], dict[int, str]]:
-    """Plain-Python oracle: valid line numbers and {line: first bad column or ''}."""
+    """Plain-Python oracle: valid line numbers and {line: first bad column or ''}.
+
+    The monotonic column, as docs/ingest.md states it: among the rows that pass every other
+    check (candidates), a glitch is a row that at least two, and more than half, of the
+    candidates among the 16 lines after it are not later than, or of the 16 lines before it
+    not earlier than; a candidate that is no glitch is valid iff it is later than the last
+    valid row."""
     header = lines[0].split(",")
     mono = MONOTONIC.get(table.name, ())
-    last = -math.inf
-    valid, rejected = [], {}
+    rejected: dict[int, str] = {}
+    cand: dict[int, float] = {}  # line -> value of the monotonic column
     for ln, line in enumerate(lines[1:], start=2):
         fields = line.split(",")
         if len(fields) != len(header):
@@ -286,15 +376,27 @@ def _reference(lines: list[str], table) -> tuple[list[int], dict[int, str]]:
                     col.max is not None and v > col.max):
                 bad = bad or col.name
             values[col.name] = v
-        if bad is None and mono and mono[0] in values:
-            if values[mono[0]] <= last:
-                bad = mono[0]
-            else:
-                last = values[mono[0]]
-        if bad is None:
-            valid.append(ln)
-        else:
+        if bad is not None:
             rejected[ln] = bad
+        elif mono and mono[0] in values:
+            cand[ln] = values[mono[0]]
+    valid, last = [], -math.inf
+    for ln in range(2, len(lines) + 1):
+        if ln in rejected:
+            continue
+        if ln not in cand:
+            valid.append(ln)
+            continue
+        v = cand[ln]
+        after = [cand[k] for k in range(ln + 1, ln + 17) if k in cand]
+        before = [cand[k] for k in range(ln - 16, ln) if k in cand]
+        n_after, n_before = sum(w <= v for w in after), sum(w >= v for w in before)
+        if (n_after >= 2 and 2 * n_after > len(after)) or (
+                n_before >= 2 and 2 * n_before > len(before)) or v <= last:
+            rejected[ln] = mono[0]
+        else:
+            valid.append(ln)
+            last = v
     return valid, rejected
 
 
@@ -307,8 +409,10 @@ def test_multi_batch_matches_reference(tmp_path, monkeypatch, batch_rows, fast):
     for i in rng.choice(300, 40, replace=False):
         kind = i % 5
         t = float(rows[i].split(",")[0])
-        if kind == 0:  # backwards in time by up to 5 rows: crosses batch boundaries of 7
-            rows[i] = f"{t - 0.01 * rng.integers(1, 6):.2f}" + rows[i][rows[i].index(","):]
+        if kind == 0:  # backwards in time by up to 5 rows (crosses batch boundaries of 7),
+            # or a glitch far ahead or behind
+            dt = rng.choice([-0.01 * rng.integers(1, 6), 50.0, -t])
+            rows[i] = f"{t + dt:.2f}" + rows[i][rows[i].index(","):]
         elif kind == 1:
             rows[i] = rows[i].replace("20.0", "2O.0")
         elif kind == 2:

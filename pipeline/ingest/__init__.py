@@ -9,6 +9,7 @@ See docs/ingest.md for the rules and the measured speed.
 
 from __future__ import annotations
 
+import itertools
 import os
 import uuid
 from dataclasses import dataclass
@@ -174,15 +175,21 @@ def ingest_csv(
                         rej = rejected.select(pl.lit(name).alias("file"), pl.all())
                         wr.write_table(_to_arrow(rej, REJECTED_SCHEMA))
 
-                carry, line = Carry(), 2
-                for chunk in pieces:
-                    res, carry = process(chunk, line, layout, checker, carry, name, FAST)
+                carry, line, tail = Carry(), 2, b""
+                for chunk in itertools.chain(pieces, [None]):  # None: decide the tail
+                    piece = tail + chunk if tail and chunk is not None else chunk or tail
+                    if not piece:
+                        break
+                    res, carry = process(piece, line, layout, checker, carry, name, FAST,
+                                         final=chunk is None)
+                    tail = res.tail
                     line += res.n_rows
                     n_rows += res.n_rows
                     n_blank += res.n_blank
                     n_valid += res.valid.height
                     n_rejected += res.rejected.height
-                    writer.submit(write, res.valid, res.rejected)
+                    if res.n_rows:
+                        writer.submit(write, res.valid, res.rejected)
             if n_rows == n_blank:
                 raise SurveyError(name, "has a header but no data rows")
             assert n_rows == n_valid + n_rejected, (n_rows, n_valid, n_rejected)

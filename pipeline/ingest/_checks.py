@@ -8,7 +8,7 @@ is reported as such, not also as "empty".
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -23,6 +23,8 @@ BLANK = "__blank__"
 MONO_FAIL = "__mono_fail__"
 PREV = "__prev__"
 PREV_LINE = "__prev_line__"
+GLITCH = "__glitch__"  # 1: later than most of the rows after it, 2: earlier than most before
+LOOK = 16  # rows on each side a glitch is judged against (a burst of up to 7 glitch rows)
 
 
 def _s(name: str) -> str:  # the stripped text of a column
@@ -33,29 +35,68 @@ def _pf(name: str) -> str:  # the text is not a number
     return f"__pf__{name}"
 
 
+_NO_ROWS = np.zeros(0)
+
+
 @dataclass(frozen=True)
 class Carry:
-    """The last valid row's value of the monotonic column and its line, across chunks."""
+    """Across chunks: the last valid row's value of the monotonic column and its line, and
+    the candidates' values of the last ``LOOK`` decided rows (NaN where a row was not one),
+    which the next rows' glitch test looks back at."""
 
     value: float = -math.inf
     line: int = 0
+    behind: np.ndarray = field(default_factory=lambda: _NO_ROWS)
 
 
 @dataclass(frozen=True)
 class Monotonic:
-    fail: np.ndarray  # bool per row
-    at: np.ndarray  # the failing rows' positions
+    fail: np.ndarray  # bool per row: a glitch, or not after the last valid row
+    glitch: np.ndarray  # int8 per row: GLITCH codes, 0 elsewhere
+    at: np.ndarray  # the positions of the rows that fail (glitches included)
     prev: np.ndarray  # for each of them, the last valid value before it
     prev_line: np.ndarray  # and that value's line
 
     def columns(self, rows: np.ndarray) -> list[pl.Series]:
-        """``MONO_FAIL``, ``PREV``, ``PREV_LINE`` for the rows at positions ``rows``."""
+        """``MONO_FAIL``, ``GLITCH``, ``PREV``, ``PREV_LINE`` for the rows at ``rows``."""
         j = np.minimum(np.searchsorted(self.at, rows), max(len(self.at) - 1, 0))
         hit = self.fail[rows]
         prev = np.where(hit, self.prev[j], np.nan) if len(self.at) else np.full(len(rows), np.nan)
         line = np.where(hit, self.prev_line[j], 0) if len(self.at) else np.zeros(len(rows))
-        return [pl.Series(MONO_FAIL, hit), pl.Series(PREV, prev),
-                pl.Series(PREV_LINE, line.astype(np.int64))]
+        return [pl.Series(MONO_FAIL, hit), pl.Series(GLITCH, self.glitch[rows]),
+                pl.Series(PREV, prev), pl.Series(PREV_LINE, line.astype(np.int64))]
+
+
+def glitches(c: np.ndarray, behind: np.ndarray, look: int = LOOK) -> np.ndarray:
+    """GLITCH code per row of ``c`` (candidate values, NaN for rows that are not candidates;
+    ``behind``: the same for the rows before ``c``, at most ``look``).
+
+    A row is a glitch when at least two, and more than half, of the candidates among the
+    ``look`` rows after it are not later than it (a time that jumps ahead and comes back),
+    or of the ``look`` rows before it are not earlier (a time that drops and comes back).
+    Its neighbours conflict with it once each, so one glitch (up to ``look // 2 - 1`` in a
+    row) is quarantined alone instead of every row until time passes it again. Vectorised:
+    ``2 look`` shifted comparisons."""
+    n = len(c)
+    back = behind[-look:]
+    ext = np.concatenate([np.full(look - len(back), np.nan), back, c, np.full(look, np.nan)])
+    later = np.zeros(n, np.int16)
+    n_later = np.zeros(n, np.int16)
+    earlier = np.zeros(n, np.int16)
+    n_earlier = np.zeros(n, np.int16)
+    with np.errstate(invalid="ignore"):
+        for d in range(1, look + 1):  # a loop over the offsets, not the rows
+            after = ext[look + d: look + d + n]
+            before = ext[look - d: look - d + n]
+            later += after <= c
+            n_later += ~np.isnan(after)
+            earlier += before >= c
+            n_earlier += ~np.isnan(before)
+    code = np.zeros(n, np.int8)
+    code[(earlier >= 2) & (2 * earlier > n_earlier)] = 2
+    code[(later >= 2) & (2 * later > n_later)] = 1
+    code[np.isnan(c)] = 0
+    return code
 
 
 def _when(chain: Any, cond: pl.Expr, msg: pl.Expr) -> Any:  # Any: polars' when/then types
@@ -131,40 +172,52 @@ class Checker:
         return work.with_columns(pl.any_horizontal([*fails, pl.col(BLANK)]).alias(BAD)).collect()
 
     @staticmethod
-    def increasing(v: np.ndarray, lines: np.ndarray, carry: Carry) -> Carry | None:
-        """The clean-chunk shortcut: the new carry if the non-NaN values strictly increase
-        from ``carry`` on, else None."""
+    def increasing(v: np.ndarray, lines: np.ndarray, carry: Carry, upto: int) -> Carry | None:
+        """The clean-chunk shortcut: the carry after the first ``upto`` rows if the non-NaN
+        values strictly increase from ``carry`` and from every value it looks back at (then no
+        row is a glitch or out of order), else None."""
         have = ~np.isnan(v)
         w = v if have.all() else v[have]
         if not len(w):
-            return carry
-        if w[0] <= carry.value or not (np.diff(w) > 0).all():
+            return _after(carry, v, lines, upto, None)
+        back = carry.behind[~np.isnan(carry.behind)]
+        if w[0] <= max(carry.value, back.max() if len(back) else -math.inf) \
+                or not (np.diff(w) > 0).all():
             return None
-        last = len(v) - 1 if have[-1] else int(np.flatnonzero(have)[-1])
-        return Carry(float(v[last]), int(lines[last]))
+        valid = np.flatnonzero(have[:upto])
+        return _after(carry, v, lines, upto, valid[-1] if len(valid) else None)
 
     def monotonic(self, v: np.ndarray, bad: np.ndarray, lines: np.ndarray,
-                  carry: Carry) -> tuple[Monotonic, Carry]:
-        """A row passing every other check (``~bad``, value not NaN) is valid iff its value
-        exceeds the last valid one. Valid values increase, so the last valid value is the
-        running maximum over the candidates so far (a candidate rejected here lies below that
-        maximum, so counting it in changes nothing): one ``maximum.accumulate``, no loop."""
+                  carry: Carry, upto: int | None = None) -> tuple[Monotonic, Carry]:
+        """Glitches first (:func:`glitches`), then: a row passing every other check (``~bad``,
+        value not NaN) and no glitch is valid iff its value exceeds the last valid one. Valid
+        values increase, so the last valid value is the running maximum over those rows so
+        far (a row rejected here lies below that maximum, so counting it in changes nothing):
+        one ``maximum.accumulate``, no loop. The carry is that after the first ``upto`` rows
+        (default all): the rest are decided again with the next chunk."""
         n = len(v)
-        cand = ~bad & ~np.isnan(v)
+        upto = n if upto is None else upto
+        cand_v = np.where(~bad & ~np.isnan(v), v, np.nan)
+        glitch = glitches(cand_v, carry.behind)
+        cand = ~np.isnan(cand_v) & (glitch == 0)
         prev = np.empty(n)
         if n:
             run = np.maximum.accumulate(np.where(cand, v, -np.inf))
             prev[0] = carry.value
             np.maximum(run[:-1], carry.value, out=prev[1:])
-        fail = cand & (v <= prev)
-        valid_at = np.flatnonzero(cand & ~fail)
+        late = cand & (v <= prev)
+        fail = late | (glitch > 0)
+        valid_at = np.flatnonzero(cand & ~late)
         at = np.flatnonzero(fail)
         k = np.searchsorted(valid_at, at) - 1  # the last valid row before each failing one
         prev_line = np.where(k >= 0, lines[valid_at[np.maximum(k, 0)]] if len(valid_at) else 0,
                              carry.line)
-        if len(valid_at):
-            carry = Carry(float(v[valid_at[-1]]), int(lines[valid_at[-1]]))
-        return Monotonic(fail, at, prev[at], prev_line), carry
+        prev_at = np.where(k >= 0, v[valid_at[np.maximum(k, 0)]] if len(valid_at) else 0.0,
+                           carry.value)
+        decided = valid_at[valid_at < upto]
+        carry = _after(carry, cand_v, lines, upto, decided[-1] if len(decided) else None,
+                       value=v)
+        return Monotonic(fail, glitch, at, prev_at, prev_line), carry
 
     def reasons(self, bad: pl.DataFrame) -> pl.DataFrame:
         """``row``, ``column`` and ``reason`` of each failing row of a working frame (with the
@@ -186,6 +239,14 @@ class Checker:
                                                          pl.lit(f" {reason}"))))
             if c is self.mono:
                 noun = "time" if c.unit == "s" else "value"
+                chain = _when(chain, pl.col(GLITCH) == 1, pl.concat_str(
+                    pl.lit(f"{c.name} "), text, pl.lit(" is later than the rows after it (a "
+                                                       f"glitch: {noun} jumps ahead and back; the "
+                                                       "rows around it are kept)")))
+                chain = _when(chain, pl.col(GLITCH) == 2, pl.concat_str(
+                    pl.lit(f"{c.name} "), text, pl.lit(" is earlier than the rows before it (a "
+                                                       f"glitch: {noun} drops and comes back; the "
+                                                       "rows around it are kept)")))
                 chain = _when(chain, pl.col(MONO_FAIL), pl.concat_str(
                     pl.lit(f"{c.name} "), text, pl.lit(" is not after "),
                     pl.col(PREV).cast(pl.String), pl.lit(" on line "),
@@ -207,3 +268,14 @@ class Checker:
             pl.when(blank).then(pl.lit("empty line (no values)")).otherwise(reason)
             .cast(pl.String).alias("reason"),
         ).collect()
+
+
+def _after(carry: Carry, cand_v: np.ndarray, lines: np.ndarray, upto: int, last: int | None,
+           value: np.ndarray | None = None) -> Carry:
+    """The carry after the first ``upto`` rows: ``last`` the position of the last valid one
+    among them (None: none, the old value stays); ``cand_v`` the rows' candidate values."""
+    value = cand_v if value is None else value
+    behind = np.concatenate([carry.behind, cand_v[:upto]])[-LOOK:]
+    if last is None:
+        return Carry(carry.value, carry.line, behind)
+    return Carry(float(value[last]), int(lines[last]), behind)

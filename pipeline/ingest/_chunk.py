@@ -18,6 +18,8 @@ import polars as pl
 from pipeline.ingest._checks import (
     BAD,
     BLANK,
+    LINE,
+    LOOK,
     Carry,
     Checker,
     clean_text,
@@ -32,15 +34,16 @@ REJECTED_COLUMNS = {"row": pl.Int64, "column": pl.String, "reason": pl.String, "
 class ChunkResult:
     valid: pl.DataFrame  # the schema's columns present in the file, parsed, and "row"
     rejected: pl.DataFrame  # REJECTED_COLUMNS, sorted by row
-    n_rows: int  # lines in the chunk
+    n_rows: int  # lines decided (the chunk's, but for the tail)
     n_blank: int  # of which empty lines
+    tail: bytes = b""  # the last lines, undecided: they go again with the next chunk
 
 
 def _ragged_frame(ragged: list[Ragged], first_line: int, ncols: int) -> pl.DataFrame:
-    rows = [(first_line + r.pos, None,
-             "empty line (no values)" if not r.text.strip() else
-             f"line has {r.n_fields} field{'s' if r.n_fields != 1 else ''}, the header has "
-             f"{ncols}", json.dumps({"_text": r.text})) for r in ragged]
+    rows = [(first_line + r.pos, r.column,
+             r.reason or ("empty line (no values)" if not r.text.strip() else
+                          f"line has {r.n_fields} field{'s' if r.n_fields != 1 else ''}, the "
+                          f"header has {ncols}"), json.dumps({"_text": r.text})) for r in ragged]
     return pl.DataFrame(rows, schema=REJECTED_COLUMNS, orient="row")
 
 
@@ -62,11 +65,22 @@ def _same_rows(a: pl.DataFrame, b: pl.DataFrame) -> np.ndarray:
 
 
 def process(chunk: bytes, first_line: int, layout: Layout, checker: Checker, carry: Carry,
-            name: str, fast: bool = True) -> tuple[ChunkResult, Carry]:
-    """Check the lines of ``chunk``, the first of which is line ``first_line`` of the file."""
-    typed = read_typed(chunk, layout) if fast else None
+            name: str, fast: bool = True, final: bool = True) -> tuple[ChunkResult, Carry]:
+    """Check the lines of ``chunk``, the first of which is line ``first_line`` of the file.
+
+    With a monotonic column and ``final`` off, the last ``LOOK`` lines are left undecided
+    (``ChunkResult.tail``): a glitch is judged against the rows after it, which the next chunk
+    holds. The caller puts them in front of the next chunk, so every decision is the same
+    however the file is cut."""
+    keep_back = 0 if final or checker.mono is None else LOOK
+    tail_at = tail_start(chunk, keep_back) if keep_back else len(chunk)
+    if tail_at is None:  # all of it is tail
+        return ChunkResult(pl.DataFrame(), pl.DataFrame(schema=REJECTED_COLUMNS), 0, 0,
+                           chunk), carry
     texts = LineTexts(chunk, layout, name, first_line)
+    typed = read_typed(chunk, layout) if fast else None
     n = typed.height if typed is not None else texts.count()
+    upto = n - keep_back
     lines = np.arange(first_line, first_line + n, dtype=np.int64)
     mono = checker.mono.name if checker.mono is not None else None
     if typed is not None:
@@ -76,16 +90,18 @@ def process(chunk: bytes, first_line: int, layout: Layout, checker: Checker, car
         sus = np.ones(n, dtype=bool)
         v = np.full(n, np.nan)
     if typed is not None and not sus.any():  # the usual chunk: all clean, time increasing?
-        after = checker.increasing(v, lines, carry) if mono else carry
+        after = checker.increasing(v, lines, carry, upto) if mono else carry
         if after is not None:
-            return ChunkResult(_typed_values(typed, layout).with_columns(row=lines),
-                               pl.DataFrame(schema=REJECTED_COLUMNS), n, 0), after
-    # Rows failing the monotonic check with every suspect left out: a subset of the final
-    # failures (fewer candidates have a lower running maximum), so read along with the suspects.
+            good = _typed_values(typed, layout).with_columns(row=lines)
+            return _decided(good, pl.DataFrame(schema=REJECTED_COLUMNS), 0, upto, n,
+                            chunk[tail_at:], first_line), after
+    # Rows failing the monotonic check with every suspect left out, read along with the
+    # suspects; those that fail only once the suspects are in are read after ("late").
     m = checker.monotonic(v, sus, lines, carry)[0] if mono else None
     early_fail = m.fail if m is not None else np.zeros(n, dtype=bool)
     if typed is not None and texts.count() != n:  # polars and the newlines disagree
-        return process(chunk, first_line, layout, checker, carry, name, fast=False)
+        return process(chunk, first_line, layout, checker, carry, name, fast=False,
+                       final=final)
 
     bad = np.zeros(n, dtype=bool)
     raw, idx, ragged = texts.rows(np.flatnonzero(sus | early_fail))
@@ -97,10 +113,10 @@ def process(chunk: bytes, first_line: int, layout: Layout, checker: Checker, car
     if mono:
         v[idx] = _floats(work[mono])
         v[rag] = np.nan
-        m, carry = checker.monotonic(v, bad, lines, carry)
+        m, carry = checker.monotonic(v, bad, lines, carry, upto)
         mono_fail = m.fail
         late = np.flatnonzero(mono_fail & ~sus & ~early_fail)
-        if len(late):  # rare: a valid suspect raised the running maximum
+        if len(late):  # rare: a valid suspect raised the running maximum, or made a glitch
             raw_l, idx_l, _ = texts.rows(late)  # these parsed cleanly, so none is ragged
             raw, idx = pl.concat([raw, raw_l]), np.concatenate([idx, idx_l])
             work = pl.concat([work, checker.parse_strings(raw_l, lines[idx_l])])
@@ -131,6 +147,28 @@ def process(chunk: bytes, first_line: int, layout: Layout, checker: Checker, car
         cols = [s.clone().scatter(at, patch[s.name]) if len(at) else s
                 for s in typed_values.get_columns()]
         good = pl.DataFrame(cols).filter(pl.Series(valid))
-    n_blank = int(work[BLANK].sum()) + sum(1 for r in ragged if not r.text.strip())
+    blank = work.filter(pl.col(BLANK))[LINE].to_numpy()
+    n_blank = int(np.count_nonzero(blank < first_line + upto)) + sum(
+        1 for r in ragged if not r.text.strip() and not r.reason and r.pos < upto)
     good = good.with_columns(row=lines[valid])
-    return ChunkResult(good, rejected, n, n_blank), carry
+    return _decided(good, rejected, n_blank, upto, n, chunk[tail_at:], first_line), carry
+
+
+def tail_start(chunk: bytes, k: int) -> int | None:
+    """Byte offset where the chunk's last ``k`` lines start; None if it has no more lines."""
+    end = len(chunk) - 1 if chunk.endswith(b"\n") else len(chunk)
+    for _ in range(k):
+        end = chunk.rfind(b"\n", 0, end)
+        if end < 0:
+            return None
+    return end + 1
+
+
+def _decided(good: pl.DataFrame, rejected: pl.DataFrame, n_blank: int, upto: int, n: int,
+             tail: bytes, first_line: int) -> ChunkResult:
+    """The result for the first ``upto`` of the chunk's ``n`` lines; ``tail`` the rest."""
+    if upto == n:
+        return ChunkResult(good, rejected, n, n_blank)
+    end = first_line + upto
+    return ChunkResult(good.filter(pl.col("row") < end), rejected.filter(pl.col("row") < end),
+                       upto, n_blank, tail)

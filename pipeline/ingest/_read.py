@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+import re
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -21,7 +23,6 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 
 from pipeline.errors import SurveyError
-from pipeline.ingest._source import locate_bad_utf8
 from schemas import NUMERIC, Column
 
 
@@ -58,8 +59,10 @@ def n_lines(buf: bytes) -> int:
 def read_typed(chunk: bytes, layout: Layout) -> pl.DataFrame | None:
     """One row per line, or None if polars cannot keep to that (see the module docstring)."""
     try:
-        df = pl.read_csv(chunk, has_header=False, schema=layout.typed_schema(),
-                         columns=layout.typed_columns(), ignore_errors=True)
+        with warnings.catch_warnings():  # "CSV malformed" on an unclosed quote: handled below
+            warnings.simplefilter("ignore")
+            df = pl.read_csv(chunk, has_header=False, schema=layout.typed_schema(),
+                             columns=layout.typed_columns(), ignore_errors=True)
     except pl.exceptions.PolarsError:  # a line with too many fields, bad UTF-8 in a text column
         return None
     if b'"' in chunk and df.height != n_lines(chunk):  # a quoted newline merged two lines
@@ -69,23 +72,110 @@ def read_typed(chunk: bytes, layout: Layout) -> pl.DataFrame | None:
 
 @dataclass(frozen=True)
 class Ragged:
+    """A line that is rejected as a whole: the wrong number of fields, or (``reason``) text
+    that is not UTF-8 or a quoted field that spans lines."""
+
     pos: int  # 0-based line position in the buffer that was read
     n_fields: int
     text: str
+    reason: str = ""  # empty: the field count is the reason
+    column: str | None = None
 
 
-def read_strings_arrow(
-    buf: bytes, layout: Layout, name: str, line_of: Callable[[int], int]
-) -> tuple[pl.DataFrame, np.ndarray, list[Ragged]]:
-    """Every column as text ("" when empty), the 0-based line position of each row, and the
-    lines with the wrong number of fields. ``line_of`` maps a position to a file line number
-    for error messages."""
+def _count(buf: bytes) -> int:
+    """Lines in ``buf``; none when it is empty."""
+    return n_lines(buf) if buf else 0
+
+
+def _split_lines(buf: bytes) -> list[bytes]:
+    parts = buf.split(b"\n")
+    return parts[:-1] if buf.endswith(b"\n") else parts
+
+
+def _without(buf: bytes, drop: set[int]) -> tuple[bytes, np.ndarray]:
+    """``buf`` without the lines ``drop`` (0-based), and the positions of the lines kept.
+    Only on the error path (a line not UTF-8, a quoted newline)."""
+    lines = _split_lines(buf)
+    kept = np.array([i for i in range(len(lines)) if i not in drop], dtype=np.int64)
+    return b"".join(lines[i] + b"\n" for i in kept), kept
+
+
+def _column_at(line: str, at: int, names: tuple[str, ...]) -> str | None:
+    """The header column holding character ``at`` of ``line``, if it splits cleanly."""
+    fields = line.rstrip("\r").split(",")
+    if len(fields) != len(names):
+        return None
+    pos = 0
+    for name, f in zip(names, fields, strict=True):
+        if pos + len(f) >= at:
+            return name
+        pos += len(f) + 1
+    return None
+
+
+def not_utf8_lines(buf: bytes, names: tuple[str, ...]) -> list[Ragged]:
+    """The lines of ``buf`` that are not UTF-8 text, each to be quarantined with the first bad
+    byte, its column and the line's text (bad bytes shown as ``\\xNN``)."""
+    try:
+        buf.decode("utf-8")
+        return []
+    except UnicodeDecodeError:
+        pass
+    text = buf.decode("utf-8", "surrogateescape")  # a bad byte b becomes U+DC00 + b
+    out: list[Ragged] = []
+    line, last, seen = 0, 0, -1
+    for m in re.finditer("[\udc80-\udcff]", text):
+        line += text.count("\n", last, m.start())
+        last = m.start()
+        if line == seen:
+            continue
+        seen = line
+        start = text.rfind("\n", 0, m.start()) + 1
+        stop = text.find("\n", m.start())
+        s = text[start:stop if stop >= 0 else len(text)]
+        shown = s.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+        out.append(Ragged(line, len(s.split(",")), shown.rstrip("\r"),
+                          f"not UTF-8 text (byte 0x{ord(m.group()) - 0xDC00:02x}); save the "
+                          "file as UTF-8", _column_at(s, m.start() - start, names)))
+    return out
+
+
+def quoted_spans(buf: bytes, line_of: Callable[[int], int]) -> list[Ragged]:
+    """Lines joined by a newline inside quotes, each to be quarantined: a line with an odd
+    number of quote characters opens a quoted field that the next such line closes (or the
+    end of the buffer). Vectorised over the buffer's bytes."""
+    a = np.frombuffer(buf, np.uint8)
+    newlines = np.flatnonzero(a == 10)
+    per_line = np.bincount(np.searchsorted(newlines, np.flatnonzero(a == 34)),
+                           minlength=len(newlines) + 1)
+    odd = np.flatnonzero(per_line % 2 == 1).tolist()
+    n = n_lines(buf)
+    lines = _split_lines(buf)
+    out = []
+    for k in range(0, len(odd), 2):  # a loop over the quoted newlines, not the lines
+        first = odd[k]
+        last = odd[k + 1] if k + 1 < len(odd) else n - 1
+        ends = (f"ends on line {line_of(last)}" if k + 1 < len(odd)
+                else "is never closed")
+        for pos in range(first, last + 1):
+            text = lines[pos].decode("utf-8", "backslashreplace").rstrip("\r")
+            reason = (f"a quoted field starts here and {ends} (a newline inside quotes: one "
+                      "record per line is needed)" if pos == first else
+                      f"inside the quoted field that starts on line {line_of(first)}")
+            out.append(Ragged(pos, 0, text, reason))
+    return out
+
+
+def _parse(buf: bytes, layout: Layout, name: str,
+           line_of: Callable[[int], int]) -> tuple[pa.Table, list[Ragged]]:
     ragged: list[Ragged] = []
 
     def handler(row: pacsv.InvalidRow) -> str:
         ragged.append(Ragged(row.number - 1, row.actual_columns, row.text))
         return "skip"
 
+    if not buf:
+        return pa.table({n: pa.array([], pa.string()) for n in layout.names}), ragged
     try:
         table = pacsv.read_csv(
             pa.py_buffer(buf),
@@ -98,19 +188,36 @@ def read_strings_arrow(
                 strings_can_be_null=False, quoted_strings_can_be_null=False),
         )
     except pa.ArrowInvalid as exc:
-        if "UTF8" in str(exc):
-            pos, column, byte = locate_bad_utf8(buf, layout.names)
-            raise SurveyError(name, f"not UTF-8 text (byte 0x{byte:02x}); save the file as "
-                              "UTF-8", row=line_of(pos), column=column) from None
-        raise SurveyError(name, f"cannot be parsed as CSV ({exc})", row=line_of(0)) from None
-    total = n_lines(buf)
-    if table.num_rows + len(ragged) != total:  # a quoted field spanning lines
-        raise SurveyError(name, "a quoted field spans lines (not supported: one record per "
-                          "line)", row=line_of(0))
-    pos = np.arange(total, dtype=np.int64)
+        raise SurveyError(name, f"cannot be parsed as CSV ({str(exc).splitlines()[0][:200]})",
+                          row=line_of(0)) from None
+    return table, ragged
+
+
+def read_strings_arrow(
+    buf: bytes, layout: Layout, name: str, line_of: Callable[[int], int]
+) -> tuple[pl.DataFrame, np.ndarray, list[Ragged]]:
+    """Every column as text ("" when empty), the 0-based line position of each row, and the
+    lines rejected whole: the wrong number of fields, not UTF-8, inside a quoted newline.
+    ``line_of`` maps a position to a file line number for messages."""
+    kept = np.arange(_count(buf), dtype=np.int64)
+    whole = not_utf8_lines(buf, layout.names)
+    if whole:
+        buf, kept = _without(buf, {r.pos for r in whole})
+    table, ragged = _parse(buf, layout, name, lambda p: line_of(int(kept[p])))
+    if table.num_rows + len(ragged) != _count(buf):  # a quoted field spanning lines
+        spans = quoted_spans(buf, lambda p: line_of(int(kept[p])))
+        whole += [Ragged(int(kept[r.pos]), r.n_fields, r.text, r.reason) for r in spans]
+        buf, kept2 = _without(buf, {r.pos for r in spans})
+        kept = kept[kept2]
+        table, ragged = _parse(buf, layout, name, lambda p: line_of(int(kept[p])))
+        if table.num_rows + len(ragged) != _count(buf):
+            raise SurveyError(name, "a quoted field spans lines (not supported: one record per "
+                              "line)", row=line_of(int(kept[0]) if len(kept) else 0))
+    pos = np.arange(_count(buf), dtype=np.int64)
     if ragged:
         pos = pos[~np.isin(pos, [r.pos for r in ragged])]
-    return pl.from_arrow(table), pos, ragged  # type: ignore[return-value]
+    ragged = [Ragged(int(kept[r.pos]), r.n_fields, r.text) for r in ragged] + whole
+    return pl.from_arrow(table), kept[pos], sorted(ragged, key=lambda r: r.pos)  # type: ignore[return-value]
 
 
 class LineTexts:
@@ -159,6 +266,8 @@ class LineTexts:
 
         Many lines (over an eighth) are cheaper read with the whole chunk, once.
         """
+        if not len(idx):
+            return pl.DataFrame(schema=dict.fromkeys(self.layout.names, pl.String)), idx, []
         if len(idx) > self.count() // 8:
             raw, pos, ragged = self._whole()
             keep = np.isin(pos, idx)
@@ -166,11 +275,13 @@ class LineTexts:
             return (raw.filter(pl.Series(keep)), pos[keep],
                     [r for r in ragged if r.pos in wanted])
         ends = self._newlines(idx)
-        starts = np.where(idx > 0, self._newlines(idx - 1) + 1, 0)
+        starts = np.zeros(len(idx), dtype=np.int64)
+        starts[idx > 0] = self._newlines(idx[idx > 0] - 1) + 1  # line 0 starts the chunk
         buf = b"".join([self.chunk[s:e] + b"\n" for s, e in zip(starts, ends, strict=True)])
         raw, pos, ragged = read_strings_arrow(
             buf, self.layout, self.name, lambda p: self.first_line + int(idx[p]))
-        return raw, idx[pos], [Ragged(int(idx[r.pos]), r.n_fields, r.text) for r in ragged]
+        return raw, idx[pos], [Ragged(int(idx[r.pos]), r.n_fields, r.text, r.reason, r.column)
+                               for r in ragged]
 
     def _whole(self) -> tuple[pl.DataFrame, np.ndarray, list[Ragged]]:
         if self._all is None:

@@ -84,6 +84,9 @@ def read_header(src: Source) -> Header:
     buf = b""
     eof = False
     while b"\n" not in buf:
+        if b"\r" in buf.rstrip(b"\r"):  # a CR inside, no LF: lines end in CR alone
+            raise SurveyError(src.name, "has CR-only line ends (old Mac style); save it with "
+                              "LF or CRLF line ends", row=1)
         block = src.read()
         if not block:
             eof = True
@@ -106,7 +109,10 @@ def read_header(src: Source) -> Header:
         hint = " (it looks gzip-compressed: name it .csv.gz)" if src.looks_gzipped else ""
         raise SurveyError(src.name, f"the header is not UTF-8 text (byte 0x{line[exc.start]:02x})"
                           f"{hint}; save the file as UTF-8", row=1) from None
-    fields = [f.strip() for f in next(csv.reader([text]))]
+    try:
+        fields = [f.strip() for f in next(csv.reader([text]))]
+    except csv.Error as exc:
+        raise SurveyError(src.name, f"the header line is not CSV ({exc})", row=1) from None
     unnamed = tuple(i + 1 for i, f in enumerate(fields) if not f)
     names = tuple(f or f"(column {i + 1})" for i, f in enumerate(fields))
     return Header(names, unnamed, rest, data_start)
@@ -163,23 +169,3 @@ def bytes_per_line(sample: bytes, header_len: int) -> float:
     sample = sample[: 1 << 16]
     n = sample.count(b"\n")
     return max(len(sample) / n, 8.0) if n else float(max(header_len, 8))
-
-
-def locate_bad_utf8(buf: bytes, names: tuple[str, ...]) -> tuple[int, str | None, int]:
-    """0-based line, column name (if the line splits cleanly) and value of the first byte that
-    is not UTF-8. Only called on the error path."""
-    for i, line in enumerate(buf.split(b"\n")):
-        try:
-            line.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            fields = line.rstrip(b"\r").split(b",")
-            column = None
-            if len(fields) == len(names):
-                pos = 0
-                for name, field in zip(names, fields, strict=True):
-                    if pos + len(field) > exc.start:
-                        column = name
-                        break
-                    pos += len(field) + 1
-            return i, column, line[exc.start]
-    return 0, None, 0
