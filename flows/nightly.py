@@ -11,7 +11,7 @@ from pathlib import Path
 
 from prefect import flow, get_run_logger
 
-from flows.survey import process_survey
+from flows.survey import USER_ERROR, process_survey
 from pipeline import chain
 from pipeline.errors import TrackstiffError
 from pipeline.survey import content_sha256, open_survey
@@ -46,10 +46,14 @@ def scan_inbox(inbox: str | Path, warehouse: str | Path,
     for folder in sorted(p for p in inbox.iterdir() if (p / "survey.toml").is_file()):
         try:
             sid = open_survey(folder).config.survey_id
+            key = chain.processing_key(content_sha256(folder), options)
         except TrackstiffError as exc:
             items.append(InboxItem(folder, None, None, "error", str(exc)))
             continue
-        key = chain.processing_key(content_sha256(folder), options)
+        except OSError as exc:  # an unreadable folder fails that survey only
+            items.append(InboxItem(folder, None, None, "error",
+                                   f"{exc.filename or folder}: {exc.strerror or exc}"))
+            continue
         old = published.get(sid)
         status = "new" if old is None else "unchanged" if old.get("key") == key else "changed"
         by_id.setdefault(sid, []).append(len(items))
@@ -73,7 +77,8 @@ def nightly_flow(folders: list[str], warehouse: str, inversion: str = "winkler",
     for folder in folders:
         state = process_survey(folder, warehouse, inversion, effects, return_state=True)
         if state.is_failed():
-            results.append({"folder": folder, "status": "failed", "message": state.message})
+            results.append({"folder": folder, "status": "failed", "message": state.message,
+                            "user_error": state.name == USER_ERROR})
             logger.error("%s: %s", folder, state.message)
         else:
             results.append({"folder": folder, **state.result()})

@@ -18,7 +18,7 @@ from prefect.states import Failed
 
 from flows.runners import task_runner_from_settings
 from pipeline import chain
-from pipeline.errors import TrackstiffError
+from pipeline.errors import TrackstiffError, system_problem
 from pipeline.simulate import CASES
 from pipeline.survey import content_sha256, open_survey
 from pipeline.warehouse import ensure_catalogue, publish, published_key
@@ -32,6 +32,22 @@ def _step_cache_key(context: Any, parameters: dict[str, Any]) -> str | None:
     return f"{context.task.name}-{parameters['key']}"
 
 
+USER_ERROR = "UserError"  # a Failed state's name when the input (or the warehouse) is at fault
+
+
+def failed(exc: BaseException) -> Any:
+    """The Failed state of a user mistake or a refusing file system (one line, no traceback;
+    named ``USER_ERROR`` when the CLI should exit 2), or None for anything else."""
+    if isinstance(exc, TrackstiffError):
+        problem = exc
+    else:
+        problem = system_problem(exc)
+        if problem is None:
+            return None
+    code = getattr(problem, "exit_code", 2)
+    return Failed(message=str(problem), name=USER_ERROR if code == 2 else "Failed")
+
+
 def _user_errors_fail(fn: Callable) -> Callable:
     """A user mistake ends the task as Failed with its one-line message, not a traceback."""
 
@@ -39,8 +55,11 @@ def _user_errors_fail(fn: Callable) -> Callable:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
-        except TrackstiffError as exc:
-            return Failed(message=str(exc))
+        except Exception as exc:
+            state = failed(exc)
+            if state is None:
+                raise
+            return state
 
     return wrapper
 
@@ -121,12 +140,14 @@ def _opts(options: dict) -> dict:
 def _check(state: Any) -> Any:
     """The task's result, or stop the flow with the task's one-line failure message."""
     if state.is_failed():
-        raise _FlowStopError(state.message or "failed")
+        raise _FlowStopError(state)
     return state.result()
 
 
 class _FlowStopError(Exception):
-    pass
+    def __init__(self, state: Any) -> None:
+        self.state = state
+        super().__init__(state.message or "failed")
 
 
 @flow(name="process-survey", log_prints=True, task_runner=task_runner_from_settings())
@@ -159,6 +180,8 @@ def process_survey(
         logger.info("%s: ingested", sid)
         align = _check(align_task(survey_dir, work, key, return_state=True))
         logger.info("%s: aligned (%s)", sid, "; ".join(align["notes"]) or "tags consistent")
+        for warning in align.get("warnings", []):
+            logger.warning("%s: %s", sid, warning)
         _check(invert_task(survey_dir, work, key, opts, return_state=True))
         if simulate:
             prep = _check(simulate_prepare_task(survey_dir, work, key, opts, return_state=True))
@@ -178,7 +201,14 @@ def process_survey(
         staged = _check(assemble_task(survey_dir, work, key, opts, return_state=True))
         pub = _check(publish_task(warehouse, staged, return_state=True))
         logger.info("%s: published as %s", sid, pub)
-        return {"survey_id": sid, "status": "published", "key": key, "publication": pub}
-    except (_FlowStopError, TrackstiffError) as exc:
+        return {"survey_id": sid, "status": "published", "key": key, "publication": pub,
+                "warnings": align.get("warnings", [])}
+    except _FlowStopError as exc:
         logger.error(str(exc))
-        return Failed(message=str(exc))
+        return Failed(message=str(exc), name=exc.state.name)
+    except Exception as exc:  # a user mistake or a refusing file system: one line
+        state = failed(exc)
+        if state is None:
+            raise
+        logger.error(str(exc))
+        return state

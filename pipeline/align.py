@@ -570,7 +570,7 @@ def geometry_offset(
     max_offset_m: float = 200.0,
     grid_m: float = 0.25,
     window_m: float | None = None,
-) -> OffsetResult:
+) -> OffsetResult | None:
     """Offset of the geometry run against the deflection run by curvature correlation.
 
     ``s_body_m``: positions (m of increasing milepost) of the car-body centre; ``kappa_body``:
@@ -578,6 +578,7 @@ def geometry_offset(
     car's positions and curvature. The geometry curvature is averaged over ``truck_centres_m``
     (the body turns with the chord between its truck centres) before correlating. The
     offset's stability is checked in separate windows (default: a third of the run, 1-4 km).
+    None when the runs overlap by less than ``4 max_offset_m``: no offset can be found.
     """
     return geometry_offset_pieces(
         _sorted_piece(s_body_m, kappa_body_per_m), (np.nanmin(s_body_m), np.nanmax(s_body_m)),
@@ -602,7 +603,7 @@ def geometry_offset_pieces(
     max_offset_m: float = 200.0,
     grid_m: float = 0.25,
     window_m: float | None = None,
-) -> OffsetResult:
+) -> OffsetResult | None:
     """:func:`geometry_offset` over the runs given piece by piece: memory stays flat with run
     length (a block of :data:`BLOCK_POINTS` grid points at a time).
 
@@ -613,7 +614,7 @@ def geometry_offset_pieces(
     lo = max(car_span_m[0], geo_span_m[0] - max_offset_m)
     hi = min(car_span_m[1], geo_span_m[1] + max_offset_m)
     if hi - lo < 4 * max_offset_m:
-        return OffsetResult(0.0, 0.0, 1, None, 0)
+        return None  # too little overlap to correlate (and none at all: no offset is 0)
     if window_m is None:
         window_m = float(np.clip((hi - lo) / 3.0, 1000.0, 4000.0))
     grid = _Grid.arange(lo, hi, grid_m)

@@ -25,7 +25,7 @@ import numpy as np
 import polars as pl
 
 import pipeline
-from pipeline import align
+from pipeline import align, odometer
 from pipeline.effects import make_effects
 from pipeline.errors import SurveyError
 from pipeline.ingest import ingest_csv
@@ -193,6 +193,8 @@ def _batches(path: Path, columns: list[str] | None = None,
 
 
 ALIGN_BATCH_ROWS = 125_000  # rows per batch (and written row group) of align's outputs
+GEOMETRY_MAX_OFFSET_M = 200.0  # the geometry run's offset is searched within +-this
+GEOMETRY_MIN_OVERLAP_M = -GEOMETRY_MAX_OFFSET_M  # spans further apart: geometry not used
 
 
 def _parquet_options(schema) -> dict:
@@ -234,6 +236,7 @@ def _map_batches(src: Path, dst: Path, fn: Callable[[pl.DataFrame], pl.DataFrame
     from pipeline.ingest._pipe import Background
 
     writer = None
+    last = None  # the last output, for its columns
 
     def write(table) -> None:
         nonlocal writer
@@ -244,12 +247,14 @@ def _map_batches(src: Path, dst: Path, fn: Callable[[pl.DataFrame], pl.DataFrame
     try:
         with Background() as behind:
             for batch in _exact_batches(_batches(src), ALIGN_BATCH_ROWS):
-                behind.submit(write, fn(batch).to_arrow())
+                last = fn(batch)
+                if last.height:  # (a batch whose rows are all left out writes nothing)
+                    behind.submit(write, last.to_arrow())
     finally:
         if writer is not None:
             writer.close()
     if writer is None:  # no rows: an empty file with the columns
-        fn(pl.read_parquet(src)).write_parquet(dst)
+        (last if last is not None else fn(pl.read_parquet(src))).write_parquet(dst)
 
 
 @dataclass
@@ -357,24 +362,41 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
             strict=False,
         )
     ]
+    stretches = _odometer_faults(folder, work)
     run = _AlignRun(fit, cfg.sign, cfg.sensor.distance_m,
-                    cfg.sign * (vehicle.axle_spacing_m / 2 + vehicle.l_c))
+                    cfg.sign * (vehicle.axle_spacing_m / 2 + vehicle.l_c),
+                    drop=[(s.first, s.last) for s in stretches])
     _map_batches(_validated_path(work, "deflection"), work / "aligned" / "deflection.parquet",
                  run)
     if run.s0_sensor is None:
         raise SurveyError(folder.rel(folder.files["deflection"]), "no valid rows")
+    warnings = []
+    if stretches:
+        warnings.append(odometer.summary(stretches, folder.rel(folder.files["deflection"])))
+        fit.notes.append(warnings[-1])
     offset = None
     if "geometry" in folder.files:
         offset = _align_geometry(folder, work, run, vehicle)
+        if not offset["used"]:
+            warnings.append(f"{folder.rel(folder.files['geometry'])}: {offset['note']}")
     run_ref = {**reference, **dict(zip(tags["tag_id"], tags["milepost"], strict=True))}
+    not_compared = {}
     for pass_run in folder.validation + folder.passes:
         prefix, _, run_tags, run_fit = _run_fit(folder, work, pass_run, run_ref)
         tag_tables.append(_tag_rows(prefix, run_tags, run_fit))
+        problems = _check_run(folder, work, pass_run, prefix, run_tags)
+        if problems:
+            not_compared[prefix] = problems
+            warnings += [f"{p}: run not compared" for p in problems]
+            fit.notes.extend(warnings[-len(problems):])
     pl.concat(tag_tables, how="diagonal_relaxed").write_parquet(work / "aligned" / "tags.parquet")
     pl.DataFrame(
         misread, schema={"file": pl.String, "row": pl.Int64, "column": pl.String,
                          "reason": pl.String, "raw": pl.String}
     ).write_parquet(work / "rejected" / "_misread_tags.parquet")
+    _quarantine_rows(_validated_path(work, "deflection"), stretches,
+                     folder.rel(folder.files["deflection"]),
+                     work / "rejected" / "_odometer.parquet")
     summary = {
         "tags_used": int(np.sum(fit.status == "used")),
         "tags_misread": int(np.sum(fit.status == "misread")),
@@ -382,27 +404,95 @@ def align_step(survey_dir: str | Path, work_dir: str | Path) -> dict:
         "tag_fit_rms_m": fit.loo_rms_m,
         "odometer_scale_error_pct": fit.scale_error_pct,
         "km": float(abs(run.s1_sensor - run.s0_sensor) / 1000.0),
+        "n_samples": run.n_kept,
         "notes": fit.notes,
+        "warnings": warnings,
+        "not_compared": not_compared,
         "geometry": offset,
     }
     _write_json(work / "align.json", summary)
     return summary
 
 
+def _odometer_faults(folder: SurveyFolder, work: Path) -> list:
+    """The deflection log's odometer checked against speed x time (pipeline.odometer), a
+    row group at a time: the stretches to quarantine (a SurveyError if it cannot place the
+    run at all)."""
+    path = folder.files["deflection"]
+    check = odometer.OdometerCheck(str(path))
+    for d in _batches(_validated_path(work, "deflection"),
+                      ["row", "t_s", "odometer_m", "speed_mps"]):
+        check.feed(d["t_s"].to_numpy(), d["odometer_m"].to_numpy(), d["speed_mps"].to_numpy(),
+                   d["row"].to_numpy())
+    return check.result()
+
+
+MIN_VALIDATION_RATE_HZ = 500.0  # inputs.md: wheel_loads.csv is sampled at 500 Hz or more
+
+
+def _check_run(folder: SurveyFolder, work: Path, run, prefix: str,
+               tags: pl.DataFrame) -> list[str]:
+    """Why a validation run or pass cannot be compared (pipeline.runcheck): its rate (a
+    validation run's) and its clock against its odometer and its tags."""
+    from pipeline.runcheck import RunCheck
+
+    key = "wheel_loads" if run.kind == "validation" else "deflection"
+    check = RunCheck(folder.rel(run.files[key]), folder.rel(run.files["tags"]),
+                     tags["t_s"].to_numpy(), tags["odometer_m"].to_numpy(),
+                     MIN_VALIDATION_RATE_HZ if run.kind == "validation" else None)
+    for d in _batches(_validated_path(work, f"{prefix}/{key}"),
+                      ["t_s", "odometer_m", "speed_mps"]):
+        check.feed(d["t_s"].to_numpy(), d["odometer_m"].to_numpy(), d["speed_mps"].to_numpy())
+    return check.problems()
+
+
+def _quarantine_rows(src: Path, stretches: list, file: str, out: Path) -> None:
+    """The rows of ``stretches`` (sample indices of the validated log ``src``) as rejected
+    records, each with its stretch's reason and the row's values as text."""
+    frames, n = [], 0
+    for d in _batches(src) if stretches else ():
+        idx = np.arange(n, n + d.height)
+        n += d.height
+        for s in stretches:
+            hit = (idx >= s.first) & (idx <= s.last)
+            if hit.any():
+                rows = d.filter(pl.Series(hit))
+                frames.append(rows.select(
+                    pl.lit(file).alias("file"), "row", pl.lit("odometer_m").alias("column"),
+                    pl.lit(s.reason).alias("reason"),
+                    pl.struct(pl.exclude("row").cast(pl.String)).struct.json_encode()
+                    .alias("raw")))
+    schema = {"file": pl.String, "row": pl.Int64, "column": pl.String, "reason": pl.String,
+              "raw": pl.String}
+    with _new_file(out) as tmp:
+        (pl.concat(frames) if frames else pl.DataFrame(schema=schema)).write_parquet(tmp)
+
+
 class _AlignRun:
     """Batch by batch, the deflection log on mileposts: sample index, axle and sensor
     positions, chainage from the first sample, true speed; and what the geometry alignment
-    needs of the whole run (the car body's span and order, whether any yaw rate is logged)."""
+    needs of the whole run (the car body's span and order, whether any yaw rate is logged).
+    ``drop``: (first, last) sample indices of quarantined stretches, left out."""
 
-    def __init__(self, fit: align.TagFit, sign: int, sensor_m: float, body_m: float) -> None:
+    def __init__(self, fit: align.TagFit, sign: int, sensor_m: float, body_m: float,
+                 drop: list[tuple[int, int]] | None = None) -> None:
         self.fit, self.sign, self.sensor_m, self.body_m = fit, sign, sensor_m, body_m
+        self.drop = np.array(drop or [], dtype=np.int64).reshape(-1, 2)
         self.n = 0
+        self.n_kept = 0
         self.s0_sensor: float | None = None
         self.s1_sensor = np.nan
         self.body = _Span()
         self.has_yaw = False
 
     def __call__(self, d: pl.DataFrame) -> pl.DataFrame:
+        sample = np.arange(self.n, self.n + d.height, dtype=np.int64)
+        self.n += d.height
+        if len(self.drop):
+            k = np.searchsorted(self.drop[:, 0], sample, side="right") - 1
+            out = (k >= 0) & (sample <= self.drop[np.maximum(k, 0), 1])
+            d, sample = d.filter(pl.Series(~out)), sample[~out]
+        self.n_kept += d.height
         odo = d["odometer_m"].to_numpy()
         s_axle = self.fit.s_of_odometer(odo)
         s_sensor = s_axle + self.sign * self.sensor_m
@@ -412,7 +502,7 @@ class _AlignRun:
             self.s1_sensor = s_sensor[-1]
         speed = d["speed_mps"].to_numpy() * self.fit.speed_factor(odo)
         out = d.with_columns(
-            sample=pl.int_range(self.n, self.n + pl.len(), dtype=pl.Int64),
+            sample=pl.Series(sample),
             s_axle_m=s_axle,
             milepost_axle=s_axle / M_PER_MI,
             milepost=s_sensor / M_PER_MI,
@@ -420,7 +510,6 @@ class _AlignRun:
             speed_true_mps=speed,
             inside_tags=self.fit.inside(odo),
         )
-        self.n += d.height
         self.body.add(s_axle - self.body_m)
         self.has_yaw = self.has_yaw or ("yaw_rate_dps" in d.columns
                                         and d["yaw_rate_dps"].null_count() < d.height)
@@ -463,18 +552,33 @@ def _geometry_pieces(path: Path, span: _Span) -> Iterator[tuple[np.ndarray, np.n
 
 
 def _align_geometry(folder, work, run: _AlignRun, vehicle) -> dict:
+    """The geometry run moved onto the deflection run's mileposts (``aligned/geometry`` and
+    ``aligned/features``), and how: the offset and its quality. A geometry run that does not
+    overlap the deflection run (by ``GEOMETRY_MIN_OVERLAP_M``, or too little to correlate when
+    there is a yaw rate) is not used at all: no aligned files, quality ``none``, a note."""
     geo_path = _validated_path(work, "geometry")
-    if not run.has_yaw:
-        result = None
-    else:
-        span = _Span()
-        for g in _batches(geo_path, ["milepost"]):
-            span.add(g["milepost"].to_numpy() * M_PER_MI)
+    for stale in ("geometry", "features"):
+        (work / "aligned" / f"{stale}.parquet").unlink(missing_ok=True)
+    span = _Span()
+    for g in _batches(geo_path, ["milepost"]):
+        span.add(g["milepost"].to_numpy() * M_PER_MI)
+    overlap_m = min(run.body.hi, span.hi) - max(run.body.lo, span.lo)
+    where = (f"geometry run at mileposts {span.lo / M_PER_MI:.3f}-{span.hi / M_PER_MI:.3f}, "
+             f"deflection run at {run.body.lo / M_PER_MI:.3f}-{run.body.hi / M_PER_MI:.3f}")
+    unused = {"offset_m": None, "corr": None, "sd_m": None, "quality": "none", "used": False}
+    if overlap_m < GEOMETRY_MIN_OVERLAP_M:
+        return {**unused, "note": f"{where}: they do not overlap, geometry not used"}
+    result = None
+    if run.has_yaw:
         result = align.geometry_offset_pieces(
             run.pieces(work / "aligned" / "deflection.parquet"), (run.body.lo, run.body.hi),
             _geometry_pieces(geo_path, span), (span.lo, span.hi),
-            truck_centres_m=2 * vehicle.l_c,
+            truck_centres_m=2 * vehicle.l_c, max_offset_m=GEOMETRY_MAX_OFFSET_M,
         )
+        if result is None:
+            return {**unused, "note": f"{where}: they overlap by {overlap_m:.0f} m, too little "
+                    f"to align (at least {4 * GEOMETRY_MAX_OFFSET_M:.0f} m are needed), "
+                    "geometry not used"}
     off_m = result.offset_m if result else 0.0
     shift_mi = off_m / M_PER_MI
     ids = {"survey_id": pl.lit(folder.config.survey_id), "line_id": pl.lit(folder.config.line_id)}
@@ -488,17 +592,22 @@ def _align_geometry(folder, work, run: _AlignRun, vehicle) -> dict:
             pl.col("milepost_start") - shift_mi, pl.col("milepost_end") - shift_mi
         ).write_parquet(work / "aligned" / "features.parquet")
     if result is None:
-        return {"offset_m": None, "corr": None, "sd_m": None, "quality": "none",
+        return {"offset_m": None, "corr": None, "sd_m": None, "quality": "none", "used": True,
                 "note": "no yaw_rate_dps in the deflection log: geometry not aligned"}
     note = f"geometry offset {off_m:+.2f} m (corr {result.corr:.3f}"
     note += f", sd {result.sd_m:.2f} m over {result.n_windows} windows)" if result.sd_m else ")"
     if result.sign < 0:
         note += "; yaw rate sign is opposite to the geometry's curvature convention"
     return {"offset_m": off_m, "corr": result.corr, "sd_m": result.sd_m,
-            "quality": result.quality, "note": note}
+            "quality": result.quality, "used": True, "note": note}
 
 
 # ------------------------------------------------------------------------------ invert
+
+
+def _has_geometry(work: Path) -> bool:
+    """Whether the survey's geometry run is used: aligned (it overlaps the deflection run)."""
+    return (work / "aligned" / "geometry.parquet").exists()
 
 
 @dataclass
@@ -529,7 +638,8 @@ class InversionContext:
         samples through the geometry car's noise filter (``align.profile_smoothing``; none
         on noise-free samples), computed once per context."""
         if not self.has_geometry:
-            raise SurveyError(self.work, "this effect needs a geometry run (geometry/)")
+            raise SurveyError(self.work, "this effect needs a geometry run (geometry/) that "
+                              "overlaps the deflection run")
         if self.profiles is not None and rail in self.profiles:
             return self.profiles[rail]
         name = f"profile_{'left' if rail == 'L' else 'right'}_mm"
@@ -598,7 +708,7 @@ def invert_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpti
                 for d in _row_range(source, cols, start, stop, INVERT_SLICE_ROWS):
                     ctx = InversionContext(d, folder.rel(folder.files["deflection"]), work,
                                            cfg.sign, cfg.sensor.distance_m,
-                                           vehicle.axle_spacing_m, "geometry" in folder.files,
+                                           vehicle.axle_spacing_m, _has_geometry(work),
                                            profiles, cfg.rail.EI_Nm2, cfg.nominal_wheel_kN,
                                            cfg.trackstiff,
                                            str(folder.rel(folder.root / "survey.toml")), cache)
@@ -897,7 +1007,7 @@ def _pass_channels(folder: SurveyFolder, work: Path, run, reference, stiff, inv_
     P0 = run.nominal_wheel_kN or cfg.nominal_wheel_kN
     ctx = InversionContext(d, folder.rel(run.files["deflection"]), work, sign,
                            cfg.sensor.distance_m, vehicle.axle_spacing_m,
-                           "geometry" in folder.files, {}, cfg.rail.EI_Nm2, P0, cfg.trackstiff,
+                           _has_geometry(work), {}, cfg.rail.EI_Nm2, P0, cfg.trackstiff,
                            str(folder.rel(folder.root / "survey.toml")))
     out = []
     for rail in ("L", "R"):
@@ -1090,18 +1200,23 @@ def compare_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOpt
     effects = [e for e in options.make_effects() if "inversion" in e.acts_on]
     reference = _run_reference(folder, work)
     channels, notes = [], []
+    refused = json.loads((work / "align.json").read_text()).get("not_compared", {})
+    notes += [f"{p}: run not compared" for problems in refused.values() for p in problems]
     if folder.passes:
         stiff = pl.read_parquet(work / "derived" / "stiffness.parquet",
                                 columns=["rail", "milepost", "u_MPa"])
         for run in folder.passes:
-            channels += _pass_channels(folder, work, run, reference, stiff, inv["model"],
-                                       effects)
+            if f"passes/{run.run_id}" not in refused:
+                channels += _pass_channels(folder, work, run, reference, stiff, inv["model"],
+                                           effects)
         del stiff
     has_track = (work / "derived" / "track" / "meta.json").exists()
     if has_track and _has_load_channels(work):
         channels += _main_load_channels(folder, work, options)
     if folder.validation and has_track:
         for run in folder.validation:
+            if f"validation/{run.run_id}" in refused:
+                continue
             found, why = _validation_channels(folder, work, run, reference, options)
             channels += found
             notes += why
@@ -1222,7 +1337,7 @@ def assemble_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     tables["surveys"] = wh.SURVEYS.conform(pl.DataFrame([{
         "survey_id": cfg.survey_id, "line_id": cfg.line_id, "date": cfg.date,
         "direction": cfg.direction, "km": ali["km"],
-        "n_samples": ing["files"]["deflection"]["n_valid"],
+        "n_samples": ali.get("n_samples", ing["files"]["deflection"]["n_valid"]),
         "n_rejected": rejected.height, "n_rows_in": n_in,
         "content_sha256": ing["content_sha256"], "processed_at": now,
         "inversion": inv["model"]["inversion"], "tags_used": ali["tags_used"],

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import math
 import re
 import tomllib
 import warnings
@@ -111,19 +112,47 @@ class SurveyFolder:
 
 
 def read_toml(path: Path) -> dict:
+    """A TOML file's contents, or one SurveyError line (not found, not UTF-8, not TOML)."""
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        data = Path(path).read_bytes()
     except FileNotFoundError:
         raise SurveyError(path, "file not found") from None
+    except OSError as exc:
+        raise SurveyError(path, f"cannot be read ({exc.strerror or exc})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SurveyError(path, f"not UTF-8 text (byte 0x{data[exc.start]:02x}); save it as "
+                          "UTF-8", row=data.count(b"\n", 0, exc.start) + 1) from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SurveyError(path, f"not valid TOML ({exc})") from None
 
 
+# Plausible ranges of the numbers in survey.toml and pass.toml (inclusive, in the key's unit):
+# a value outside one is a typo or a corrupt file, refused by name before any work starts.
+TOML_RANGES = {
+    "H_mm": (10.0, 2000.0),  # sensor to contact plane: within the h bounds of deflection.csv
+    "distance_m": (0.1, 10.0),
+    "noise_mm": (1e-4, 10.0),
+    "E_GPa": (50.0, 400.0),  # steel is about 207
+    "I_m4": (1e-6, 1e-3),  # rail sections are 1e-5 to 6e-5
+    "nominal_wheel_kN": (1.0, 1000.0),  # the load bounds of deflection.csv
+}
+
+
 def _number(d: dict, key: str, default: float, file: Path, section: str) -> float:
+    """``d[key]`` (or ``default``) as a finite number within ``TOML_RANGES[key]``."""
     value = d.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-        raise SurveyError(file, f"[{section}] {key} = {value!r} must be a positive number")
+    what = f"[{section}] {key} = {value!r}"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SurveyError(file, f"{what} must be a number")
+    if not math.isfinite(value):
+        raise SurveyError(file, f"{what} is not a finite number")
+    lo, hi = TOML_RANGES.get(key, (0.0, math.inf))
+    if not lo <= value <= hi or value <= 0:
+        raise SurveyError(file, f"{what} is outside {lo:g} to {hi:g}")
     return float(value)
 
 

@@ -82,7 +82,7 @@ def test_truncated_gzip_fails_in_one_line_and_publishes_nothing(tmp_path, exampl
     data = gzip.compress(raw)
     (folder / "deflection.csv.gz").write_bytes(data[: len(data) // 2])
     wh = tmp_path / "wh"
-    assert main(["run", str(folder), "--warehouse", str(wh)]) == 1
+    assert main(["run", str(folder), "--warehouse", str(wh)]) == 2
     err = capsys.readouterr().err.strip()
     assert "deflection.csv.gz" in err and "gzip" in err.lower()
     assert _sql(wh, "select count(*) from surveys") == [(0,)]
@@ -99,20 +99,20 @@ def test_nightly_refuses_duplicate_survey_ids_and_processes_the_rest(tmp_path, e
     toml = other / "survey.toml"
     toml.write_text(toml.read_text().replace('"HO-A6687EE305"', '"HO-OTHER"'))
     wh = tmp_path / "wh"
-    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 1
+    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 2
     err = capsys.readouterr().err
     assert err.count("duplicate survey_id 'HO-A6687EE305'") == 2
     assert _sql(wh, "select survey_id from surveys") == [("HO-OTHER",)]
     # nothing changed: a second nightly skips it without starting Prefect
-    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 1
+    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 2
     assert "HO-OTHER: unchanged, skipped" in capsys.readouterr().out
     # an upgraded library (another code digest) re-processes it once
     from pipeline import chain
 
     monkeypatch.setattr(chain, "code_sha256", lambda: "an upgraded library")
-    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 1
+    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 2
     assert "1 published, 0 unchanged" in capsys.readouterr().out
-    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 1
+    assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 2
     assert "HO-OTHER: unchanged, skipped" in capsys.readouterr().out
 
 

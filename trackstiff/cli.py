@@ -1,19 +1,21 @@
 """``trackstiff``: the command line of outputs.md.
 
 Every command takes ``--warehouse W`` (default ``$TRACKSTIFF_WAREHOUSE``, else ``./warehouse``).
-A user mistake ends with one line on stderr and exit status 2; a survey that fails to process
-ends with its one-line reason and exit status 1.
+A user mistake (bad input, a read-only warehouse) ends with one line on stderr and exit status
+2; a survey that fails to process otherwise (a full disk) ends with its one-line reason and exit
+status 1. Prefect's own log lines stay off the console unless ``--verbose``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
 from pathlib import Path
 
-from pipeline.errors import TrackstiffError
+from pipeline.errors import TrackstiffError, system_problem
 
 EXIT_USER_ERROR = 2
 EXIT_FAILED = 1
@@ -26,6 +28,31 @@ def _warehouse_arg(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--warehouse", type=Path, default=default_warehouse(),
                    help="warehouse folder (default $TRACKSTIFF_WAREHOUSE or ./warehouse)")
+    p.add_argument("--verbose", action="store_true", default=argparse.SUPPRESS,
+                   help="show Prefect's log lines and full warnings")
+
+
+def _writable(warehouse: Path) -> None:
+    """One line now, before Prefect starts, if the warehouse cannot be written."""
+    import tempfile
+
+    try:
+        warehouse.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=warehouse).close()
+    except OSError as exc:
+        raise system_problem(exc) or TrackstiffError(f"{warehouse}: cannot be written "
+                                                     f"({exc.strerror or exc})") from None
+
+
+def _exit_code(state) -> int:
+    from flows.survey import USER_ERROR
+
+    return EXIT_USER_ERROR if state.name == USER_ERROR else EXIT_FAILED
+
+
+def _warn(survey_id: str, warnings_: list[str]) -> None:
+    for w in warnings_:
+        print(f"trackstiff: {survey_id}: warning: {w}", file=sys.stderr)
 
 
 def _effects(value: str | None) -> list[str]:
@@ -57,12 +84,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
     effects, modules = _effects(args.effects), _modules(args.effects_module)
     _check_options(args.inversion, effects, modules)
+    _writable(args.warehouse)
     state = process_survey(str(args.survey_dir), str(args.warehouse), args.inversion, effects,
                            force=args.force, effect_modules=modules, return_state=True)
     if state.is_failed():
         print(f"trackstiff: {state.message}", file=sys.stderr)
-        return EXIT_FAILED
+        return _exit_code(state)
     res = state.result()
+    _warn(res["survey_id"], res.get("warnings", []))
     _say(f"{res['survey_id']}: {res['status']} -> {args.warehouse}")
     return 0
 
@@ -75,7 +104,7 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
     items = scan_inbox(inbox, warehouse, ChainOptions(inversion, tuple(effects)))
     todo = [i for i in items if i.status in ("new", "changed")]
     n_unchanged = sum(i.status == "unchanged" for i in items)
-    n_failed = 0
+    n_failed = n_other = 0  # refused for their input; failed otherwise
     for item in items:
         if item.status == "unchanged":
             _say(f"{item.survey_id}: unchanged, skipped")
@@ -84,16 +113,19 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
             print(f"trackstiff: {item.message}", file=sys.stderr)
     n_done = 0
     if todo:
+        _writable(warehouse)
         for r in nightly_flow([str(i.folder) for i in todo], str(warehouse), inversion, effects):
             if r["status"] == "failed":
                 n_failed += 1
+                n_other += not r.get("user_error", False)
                 print(f"trackstiff: {r['message']}", file=sys.stderr)
             else:
                 n_done += 1
+                _warn(r["survey_id"], r.get("warnings", []))
                 _say(f"{r['survey_id']}: {r['status']}")
     _say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
          f"in {time.perf_counter() - t0:.1f} s")
-    return EXIT_FAILED if n_failed else 0
+    return EXIT_FAILED if n_other else EXIT_USER_ERROR if n_failed else 0
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
@@ -214,7 +246,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                            effect_modules=modules, return_state=True)
     if state.is_failed():
         print(f"trackstiff: {state.message}", file=sys.stderr)
-        return EXIT_FAILED
+        return _exit_code(state)
     res = state.result()
     cmp = json.loads((work_root / res["key"][:16] / "compare.json").read_text())
     _print_compare(cmp, effects)
@@ -363,6 +395,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trackstiff", description=__doc__.splitlines()[0])
+    parser.add_argument("--verbose", action="store_true",
+                        help="show Prefect's log lines and full warnings")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="the main job on the bundled sample surveys")
@@ -458,17 +492,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet() -> None:
+    """Prefect's console log lines off (they still reach a Prefect server's API), and each
+    Python warning as one line."""
+    os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
+    warnings.showwarning = lambda message, category, *a, **k: print(
+        f"trackstiff: warning: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     warnings.simplefilter("ignore", ResourceWarning)
+    if not getattr(args, "verbose", False) and args.func is not cmd_serve:
+        _quiet()
     try:
         return int(args.func(args) or 0)
     except TrackstiffError as exc:
         print(f"trackstiff: {exc}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return getattr(exc, "exit_code", EXIT_USER_ERROR)
     except KeyboardInterrupt:
         print("trackstiff: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a read-only or full file system: one line, not a traceback
+        problem = system_problem(exc)
+        if getattr(args, "verbose", False):
+            raise
+        if problem is None and "Prefect API server" in str(exc):  # a machine too busy
+            problem = TrackstiffError(f"{exc} (retry, or start one: see README, Nightly)")
+            problem.exit_code = EXIT_FAILED
+        if problem is None:
+            raise
+        print(f"trackstiff: {problem}", file=sys.stderr)
+        return problem.exit_code
 
 
 if __name__ == "__main__":

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import SurveyError
 
 G_MPS2 = 9.81
+MAX_PARAM = 1e10  # SI; the largest parameter (a pad stiffness, N/m) is about 2e8
 
 
 @dataclass(frozen=True)
@@ -61,14 +61,10 @@ def read_vehicle_toml(path: str | Path | None) -> VehicleParams:
     """A vehicle.toml (inputs.md): any missing parameter takes the hopper286k value."""
     if path is None:
         return hopper286k()
+    from pipeline.survey import read_toml
+
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            d = tomllib.load(fh)
-    except FileNotFoundError:
-        raise SurveyError(path, "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SurveyError(path, f"not valid TOML ({exc})") from None
+    d = read_toml(path)
     values = {}
     for key, value in d.items():
         if key == "name":
@@ -76,8 +72,10 @@ def read_vehicle_toml(path: str | Path | None) -> VehicleParams:
             continue
         if key not in PARAM_NAMES:
             continue  # extra keys are ignored (inputs.md), reported by the caller if wanted
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
-            raise SurveyError(path, f"{key} = {value!r} must be a non-negative number")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not 0 <= value <= MAX_PARAM:  # nan and inf fail too
+            raise SurveyError(path, f"{key} = {value!r} must be a number from 0 to "
+                              f"{MAX_PARAM:g}")
         values[key] = float(value)
     values.setdefault("name", path.parent.name if path.parent.name else "vehicle")
     return dataclasses.replace(hopper286k(), **values)
