@@ -139,7 +139,7 @@ def test_warnings_are_one_line_and_prefect_is_quiet_unless_verbose(monkeypatch, 
     cli._quiet_prefect(verbose=True)
     assert "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL" not in os.environ
     cli._quiet_prefect(verbose=False)
-    assert os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] == "WARNING"
+    assert os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] == "CRITICAL"
     monkeypatch.setenv("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "DEBUG")
     cli._quiet_prefect(verbose=False)  # an explicit value wins
     assert os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] == "DEBUG"

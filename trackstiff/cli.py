@@ -1,8 +1,9 @@
 """``trackstiff``: the command line of outputs.md.
 
 Every command takes ``--warehouse W`` (default ``$TRACKSTIFF_WAREHOUSE``, else ``./warehouse``).
-A user mistake ends with one line on stderr and exit status 2; a survey that fails to process
-ends with its one-line reason and exit status 1.
+A user mistake (bad input, a read-only warehouse) ends with one line on stderr and exit status
+2; a survey that fails to process otherwise (a full disk) ends with its one-line reason and exit
+status 1. Prefect's own log lines stay off the console unless ``--verbose``.
 """
 
 from __future__ import annotations
@@ -14,15 +15,18 @@ import time
 import warnings
 from pathlib import Path
 
-from pipeline.errors import TrackstiffError
+from pipeline.errors import TrackstiffError, system_problem
 from trackstiff import checks
 from trackstiff.common import (
     EXIT_FAILED,
     EXIT_USER_ERROR,
     check_options,
     effect_specs,
+    exit_code,
     module_paths,
     say,
+    warn,
+    writable,
 )
 from trackstiff.lab_cli import cmd_compare, cmd_diagnose, record_lab
 from trackstiff.store_cli import cheap_verify, cmd_gc, cmd_verify, scrub_budget_gb, survey_whole
@@ -37,10 +41,11 @@ def _warehouse_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _quiet_prefect(verbose: bool) -> None:
-    """Prefect's console shows warnings and errors only, unless ``verbose`` (its log on the
-    server is kept whole). Set before Prefect loads; an explicit environment value wins."""
+    """Prefect's console log lines off, unless ``verbose`` (its log on a server is kept whole;
+    trackstiff prints each outcome in its own line). Set before Prefect loads; an explicit
+    environment value wins."""
     if not verbose:
-        os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "WARNING")
+        os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -57,12 +62,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
     from flows.survey import process_survey
 
+    writable(args.warehouse)
     state = process_survey(str(args.survey_dir), str(args.warehouse), args.inversion, effects,
                            force=args.force, effect_modules=modules, return_state=True)
     if state.is_failed():
         print(f"trackstiff: {state.message}", file=sys.stderr)
-        return EXIT_FAILED
+        return exit_code(state)
     res = state.result()
+    warn(res["survey_id"], res.get("warnings", []))
     say(f"{res['survey_id']}: {res['status']} -> {args.warehouse}")
     if res["status"] == "published":  # a skipped run made no new model run to record
         record_lab(args.warehouse, res["survey_id"], res.get("key"), "run")
@@ -81,7 +88,7 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
     items = scan_inbox(inbox, warehouse, ChainOptions(inversion, tuple(effects)))
     todo = [i for i in items if i.status in ("new", "changed")]
     n_unchanged = sum(i.status == "unchanged" for i in items)
-    n_failed = 0
+    n_failed = n_other = 0  # refused for their input; failed otherwise
     for item in items:
         if item.status == "unchanged":
             say(f"{item.survey_id}: unchanged, skipped")
@@ -90,19 +97,22 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
             print(f"trackstiff: {item.message}", file=sys.stderr)
     n_done = 0
     if todo:
+        writable(warehouse)
         for r in nightly_flow([str(i.folder) for i in todo], str(warehouse), inversion, effects):
             if r["status"] == "failed":
                 n_failed += 1
+                n_other += not r.get("user_error", False)
                 print(f"trackstiff: {r['message']}", file=sys.stderr)
             else:
                 n_done += 1
+                warn(r["survey_id"], r.get("warnings", []))
                 say(f"{r['survey_id']}: {r['status']}")
                 if r["status"] == "published":
                     record_lab(warehouse, r["survey_id"], r.get("key"), "run")
     say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
          f"in {time.perf_counter() - t0:.1f} s")
     damaged = cheap_verify(warehouse, scrub_gb)
-    return EXIT_FAILED if n_failed or damaged else 0
+    return EXIT_FAILED if n_other or damaged else EXIT_USER_ERROR if n_failed else 0
 
 
 def cmd_nightly(args: argparse.Namespace) -> int:
@@ -272,8 +282,8 @@ def _run_options(p: argparse.ArgumentParser, *, modules: bool = True,
                  verbose: bool = True) -> None:
     if verbose:
         p.add_argument("--verbose", action="store_true",
-                       help="show Prefect's log of every flow and task run (default: its "
-                            "warnings and errors only)")
+                       help="show Prefect's log of every flow and task run, and a traceback "
+                            "instead of one line (default: trackstiff's own lines only)")
     p.add_argument("--effects", default=None, metavar="SPECS", help=EFFECTS_HELP)
     p.add_argument("--inversion", choices=("winkler", "cubic"), default="winkler",
                    help=INVERSION_HELP)
@@ -456,9 +466,20 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except TrackstiffError as exc:
         print(f"trackstiff: {exc}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return getattr(exc, "exit_code", EXIT_USER_ERROR)
     except KeyboardInterrupt as exc:
         return _interrupted(args.command, str(exc) == "SIGTERM")
+    except Exception as exc:  # a read-only or full file system: one line, not a traceback
+        problem = system_problem(exc)
+        if getattr(args, "verbose", False):
+            raise
+        if problem is None and "Prefect API server" in str(exc):  # a machine too busy
+            problem = TrackstiffError(f"{exc} (retry, or start one: see README, Nightly)")
+            problem.exit_code = EXIT_FAILED
+        if problem is None:
+            raise
+        print(f"trackstiff: {problem}", file=sys.stderr)
+        return problem.exit_code
 
 
 def _interrupted(command: str, sigterm: bool) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.errors import TrackstiffError
+from pipeline.errors import TrackstiffError, system_problem
 
 EXIT_USER_ERROR = 2
 EXIT_FAILED = 1
@@ -48,3 +48,30 @@ def manifest_entry(warehouse: Path, survey_id: str) -> dict:
         raise TrackstiffError(f"survey {survey_id!r} is not published in {warehouse} "
                               f"(published: {known})")
     return surveys[survey_id]
+
+
+def writable(warehouse: Path) -> None:
+    """One line now, before Prefect starts, if the warehouse cannot be written."""
+    import tempfile
+
+    try:
+        warehouse.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=warehouse).close()
+    except OSError as exc:
+        raise system_problem(exc) or TrackstiffError(f"{warehouse}: cannot be written "
+                                                     f"({exc.strerror or exc})") from None
+
+
+def exit_code(state) -> int:
+    """A failed flow's exit status: 2 for a user mistake (its input), 1 otherwise."""
+    from flows.survey import USER_ERROR
+
+    return EXIT_USER_ERROR if state.name == USER_ERROR else EXIT_FAILED
+
+
+def warn(survey_id: str, warnings_: list[str]) -> None:
+    """A survey's warnings (odometer faults, runs not compared), one line each on stderr."""
+    import sys
+
+    for w in warnings_:
+        print(f"trackstiff: {survey_id}: warning: {w}", file=sys.stderr)

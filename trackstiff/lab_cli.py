@@ -10,9 +10,9 @@ from pathlib import Path
 from pipeline.errors import TrackstiffError
 from trackstiff import checks
 from trackstiff.common import (
-    EXIT_FAILED,
     check_options,
     effect_specs,
+    exit_code,
     manifest_entry,
     module_paths,
     say,
@@ -46,7 +46,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                            effect_modules=modules, return_state=True)
     if state.is_failed():
         print(f"trackstiff: {state.message}", file=sys.stderr)
-        return EXIT_FAILED
+        return exit_code(state)
     res = state.result()
     cmp = json.loads((work_root / res["key"][:16] / "compare.json").read_text())
     print_compare(cmp, effects)
