@@ -17,6 +17,11 @@ import json  # noqa: E402
 
 import pytest  # noqa: E402
 
+# Prefect loaded now, while pytest's session-wide capture is sys.stderr: its console log handler
+# keeps the stream it was made with, and a test's capsys stream is closed after that test (a
+# later flow's log line would then fail on "I/O operation on closed file", and recurse)
+import flows.survey  # noqa: E402,F401
+
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLES = REPO / "tests" / "fixtures" / "outside"  # tests/fixtures/outside/README.md
 EXAMPLE_ID = "HO-A6687EE305"

@@ -335,16 +335,7 @@ def test_changed_table_builder_never_serves_the_cached_table(tmp_path, monkeypat
     assert curve_key() != before
 
 
-@pytest.fixture
-def prefect_loaded():
-    """Prefect imported before capsys starts: its console log handler keeps the stream it
-    was made with, and capsys's is closed after the test (a later flow's log then kills
-    its thread: "I/O operation on closed file")."""
-    import flows.nightly  # noqa: F401
-
-
-def test_nightly_fails_loudly_on_damage_its_scrub_finds_a_changed_byte(prefect_loaded,
-                                                                        tmp_path, capsys):
+def test_nightly_fails_loudly_on_damage_its_scrub_finds_a_changed_byte(tmp_path, capsys):
     """nightly's check: sizes and file ends of every file, and the files least recently
     hashed up to a budget. A changed byte in the middle of a Parquet file passes the cheap
     part; the scrub finds it (at once under the budget, in turns over it)."""
