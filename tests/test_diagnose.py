@@ -259,3 +259,13 @@ def test_a_fold_that_cannot_see_a_parameter_leaves_it_at_the_baseline():
     assert x[0] == pytest.approx(0.2, abs=0.01)  # the other parameter is still fitted
     x_all = dg.fit_fold(em, np.ones(n), np.ones(n, bool))
     np.testing.assert_allclose(x_all, x_true, atol=0.02)
+
+
+def test_a_void_is_not_tried_beside_a_cubic_foundation_just_added():
+    """Both set the wheel's spring law in the simulation, which refuses the pair: once
+    cubic_foundation is in the model, the void candidate is left out (a crash before)."""
+    from pipeline.lab.candidates import excluded_by
+
+    assert excluded_by("void", ["rail_profile", "cubic_foundation:y_c_mm=5"]) == "cubic_foundation"
+    assert excluded_by("cubic_foundation", ["void:g_mm=1,intervals=[[1,2]]"]) == "void"
+    assert excluded_by("void", ["rail_profile", "dynamic_load"]) is None

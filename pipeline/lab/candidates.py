@@ -43,6 +43,17 @@ class Knob:
         return float(x * self.scale)
 
 
+# effects the model cannot carry together: both set the wheel's spring law in the simulation
+# (``pipeline.vehicle.laws.laws_for_effects`` refuses the pair)
+EXCLUSIVE: dict[str, set[str]] = {"cubic_foundation": {"void"}, "void": {"cubic_foundation"}}
+
+
+def excluded_by(effect: str, current: list[str]) -> str | None:
+    """The effect of ``current`` (spec strings) that ``effect`` cannot be added beside, if any."""
+    names = [c.split(":")[0] for c in current]
+    return next((n for n in names if n in EXCLUSIVE.get(effect, set())), None)
+
+
 @dataclass(frozen=True)
 class Candidate:
     """A catalogue effect as the diagnosis tries it.

@@ -17,6 +17,7 @@ import numpy as np
 import polars as pl
 
 from pipeline.lab import diagnose as dg
+from pipeline.lab.candidates import excluded_by
 from pipeline.lab.fit import REFINE, Tried, confirm_candidate, try_candidate
 from pipeline.lab.judge import diagnosis_row, judge_step, source_groups, unavailable_row
 
@@ -112,6 +113,13 @@ class ForwardStepwise:
             local: dict = {}
             tryable = []
             for c in usable:
+                other = excluded_by(c.effect, current)
+                if other is not None:  # e.g. a void beside a cubic foundation just added
+                    if not any(r["effect"] == c.effect for r in rows):
+                        rows.append({**unavailable_row(c, step, th, []), "note":
+                                     f"cannot be added beside {other}: both set the wheel's "
+                                     "spring law in the simulation"})
+                    continue
                 if getattr(c, "local", False) and localise is not None:
                     got = localise(c, z, current)
                     if isinstance(got, str):
