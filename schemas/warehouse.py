@@ -342,8 +342,9 @@ DIAGNOSIS = Table(
                description="held-out RMSE of the validation wheel loads after"),
         Column("verdict", dtype="str",
                allowed=("missing", "not_supported", "not_identifiable", "not_tried"),
-               description="missing | not_supported | not_identifiable | not_tried (the "
-               "survey lacks what it needs, or its model run failed: see note)"),
+               description="missing, not_supported, not_identifiable, or not_tried (the "
+               "survey lacks what it needs, the model cannot carry it beside an effect already "
+               "in it, or its model run failed: see note)"),
         Column("note", dtype="str", nullable=True,
                description="why: failed test, look-alike candidate and the run that would "
                "separate them, or what the survey lacks"),
