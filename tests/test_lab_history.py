@@ -26,7 +26,7 @@ def residuals(rng: np.random.Generator, sd_h: float, sd_q: float) -> pl.DataFram
 
 
 def record(rng, kind="compare", sd_h=0.2, sd_q=0.6, specs=()):
-    cmp = {"model_run_id": f"S-cmp-{kind}", "processing_key": "k" * 64,
+    cmp = {"model_run_id": f"S-cmp-{'-'.join(specs) or 'baseline'}", "processing_key": "k" * 64,
            "effects": [{"name": s.split(":")[0]} for s in specs],
            "options": {"effects": list(specs), "inversion": "winkler"}}
     return hi.compare_record(kind, cmp, residuals(rng, sd_h, sd_q))
@@ -59,6 +59,13 @@ def test_append_read_and_the_change_table(tmp_path):
     stair = hi.staircase(h).filter(pl.col("source") == "passes/P1")
     assert stair["step"].to_list() == [1, 2]
     assert stair["effects"].to_list() == ["baseline", "rail_profile"]
+    # `compare` right after the `run` that made the model run: the same model, one step, and
+    # the previous figures are still the baseline's
+    hi.append(tmp_path, "S", record(rng, "compare", sd_h=0.2, specs=("rail_profile",)))
+    h = hi.read(tmp_path, "S")
+    prev, cur = hi.previous_and_current(h)
+    assert prev["specs"] == [] and cur["specs"] == ["rail_profile"]
+    assert hi.staircase(h).filter(pl.col("source") == "passes/P1")["step"].to_list() == [1, 2]
 
 
 def test_a_torn_or_damaged_line_is_left_out_and_the_rest_read(tmp_path):

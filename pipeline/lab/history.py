@@ -156,9 +156,23 @@ def read(warehouse: str | Path, survey_id: str) -> History:
     return History(records, bad)
 
 
+def model_runs(history: History) -> list[dict]:
+    """The records that compared the model (``run`` or ``compare``), one per model run: a
+    compare of the model run just recorded (``trackstiff run`` then ``compare``) repeats
+    its figures and is folded into it (the latest kept)."""
+    out: list[dict] = []
+    for r in history.of_kind("run", "compare"):
+        if out and r.get("model_run_id") and r.get("model_run_id") == out[-1].get("model_run_id"):
+            out[-1] = r
+        else:
+            out.append(r)
+    return out
+
+
 def previous_and_current(history: History) -> tuple[dict | None, dict | None]:
-    """The last two records that compared the model (``run`` or ``compare``)."""
-    runs = history.of_kind("run", "compare")
+    """The last two model runs compared (:func:`model_runs`): the one before this one, whose
+    figures a user compares this one's with, and this one."""
+    runs = model_runs(history)
     return (runs[-2] if len(runs) > 1 else None), (runs[-1] if runs else None)
 
 
@@ -182,10 +196,10 @@ def change_table(previous: dict | None, current: dict) -> pl.DataFrame:
 
 
 def staircase(history: History) -> pl.DataFrame:
-    """The error staircase: every ``run``/``compare`` record in order (``step`` 1..), per
-    source its RMS in noise-floor units, with the effects of that model run."""
+    """The error staircase: every model run compared, in order (``step`` 1..;
+    :func:`model_runs`), per source its RMS in noise-floor units, with its effects."""
     rows = []
-    for k, r in enumerate(history.of_kind("run", "compare"), start=1):
+    for k, r in enumerate(model_runs(history), start=1):
         for source, e in r["sources"].items():
             rows.append({"step": k, "created_at": r["created_at"], "kind": r["kind"],
                          "effects": ", ".join(r.get("specs") or r.get("effects") or [])

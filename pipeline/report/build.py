@@ -249,7 +249,8 @@ def error_history_step(ctx: ReportContext) -> h.Section:
     from pipeline.lab import history
 
     hist = history.read(ctx.src.warehouse, ctx.survey["survey_id"])
-    runs = rlab.history_runs(hist.records) if hist.of_kind("run", "compare") else ctx.runs
+    recorded = history.model_runs(hist)
+    runs = rlab.history_runs(recorded) if recorded else ctx.runs
     return rlab.error_history_section(runs, ctx.survey["survey_id"],
                                       current_run_id=ctx.current_compare_id,
                                       dpi=ctx.options.dpi)

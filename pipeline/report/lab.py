@@ -586,7 +586,7 @@ def staircase(runs: pl.DataFrame) -> pl.DataFrame:
 
 
 def history_runs(records: list[dict]) -> pl.DataFrame:
-    """The lab history's ``run``/``compare`` records (``pipeline.lab.history``) as
+    """The lab history's model runs (``pipeline.lab.history.model_runs``) as
     ``model_runs``-like compare rows for :func:`staircase`, with the noise floor of every
     channel (``floor`` JSON ``{"<source>:<channel>": floor}``)."""
     rows = []
