@@ -33,6 +33,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -140,6 +141,17 @@ def void_location(summary: dict, truth: dict, span: tuple[float, float]) -> dict
             "found_false": int(sum(not x for x in near_any))}
 
 
+def strongest_left_z(summary: dict) -> float | None:
+    """The void search's best start not located (its statistic): the clean surveys' values
+    are the search's null, which the threshold is calibrated on."""
+    rec = summary.get("located", {}).get("void", {}).get("strongest_left")
+    if rec:
+        return rec.get("z")
+    note = next((r.get("note") or "" for r in summary["rows"] if r["effect"] == "void"), "")
+    m = re.search(r"scored ([-0-9.]+)", note)
+    return float(m.group(1)) if m else None
+
+
 def run_case(out: Path, part: str, hidden, params: dict, seed: int, km: float,
              noise: str = "white 0.15 mm") -> dict:
     tag = ("+".join(hidden) if isinstance(hidden, (list, tuple)) else hidden) or "clean"
@@ -176,6 +188,7 @@ def run_case(out: Path, part: str, hidden, params: dict, seed: int, km: float,
             "signature_rms": {src: sig["rms_noise_units"] for src, sig in
                               s["signature"].items()},
             "voids": void_location(s, truth, span),
+            "void_strongest_left_z": strongest_left_z(s),
             "t_synth": t_synth, "t_chain": t_chain, "t_diag": t_diag,
             "evaluations": s["evaluations"]}
 

@@ -1690,12 +1690,16 @@ def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, b
         intervals.append((lo, hi))
         found.append({"milepost_start": lo, "milepost_end": hi, "hint": True})
     if not intervals:
+        best = loc.strongest_left
+        short = (f"; the strongest stretch, at milepost {best['milepost']:.4f}, scored "
+                 f"{best['z']:.1f}" if best else "")
         return ("no void located: no energy-filter peak above "
-                f"{vd.THRESHOLD:g} in the data of two groups or more")
+                f"{vd.THRESHOLD:g} in the data of two groups or more{short}")
     rows = ",".join(f"[{lo:.7f},{hi:.7f}]" for lo, hi in sorted(intervals))
     located = dataclasses.replace(cand, extra=f"intervals=[{rows}]")
     channel_id = res.select(pl.struct("source", "channel").rank("dense")).to_series().to_numpy()
-    return located, near, dg.placebo_shifts(mp, channel_id, near), {"intervals": found}
+    return located, near, dg.placebo_shifts(mp, channel_id, near), {
+        "intervals": found, "strongest_left": loc.strongest_left}
 
 
 def _diag_on_rows(base: pl.DataFrame, other: pl.DataFrame) -> np.ndarray:

@@ -30,7 +30,7 @@ Units: mileposts in mi, positions in m, gaps in mm, statistics dimensionless.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import polars as pl
@@ -229,7 +229,8 @@ def scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.ndarray
 
 def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD,
           max_n: int | None = None, gap_mm: float = COMB_GAP_MM,
-          core_m: tuple[float, float] = CORE_M, reach_m: float = REACH_M) -> list[Located]:
+          core_m: tuple[float, float] = CORE_M, reach_m: float = REACH_M,
+          strongest_left: dict | None = None) -> list[Located]:
     """Located voids, strongest first, by explaining away: scan (:func:`scan`), take the
     best kind's highest statistic if above ``threshold``, remove that void's error from the
     residual (its bins from ``core_m[0]`` before its start to ``core_m[1]`` after its end,
@@ -237,7 +238,8 @@ def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD
     located one (closer voids are reported as one); at most ``max_n``. Removing the error,
     not just the neighbouring peaks, is what keeps a strong void's side lobes (the kernel
     still overlapping its error a template's reach away) from reading as voids of their own,
-    while a second void nearby still stands."""
+    while a second void nearby still stands. ``strongest_left``, when given, receives the
+    best start not located (``z``, ``milepost``): how far the next candidate fell short."""
     g = Grid(grid.s0_m, grid.channels, grid.rails, grid.units, grid.Z.copy(), grid.W.copy(),
              grid.bin_of_row, grid.channel_of_row)
     out: list[Located] = []
@@ -255,6 +257,8 @@ def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD
             top[max(0, j - int(reach_m)):j + int(np.ceil(v.length_m + core_m[1])) + 1] = -np.inf
         i = int(np.argmax(top))
         if not top[i] >= threshold:
+            if strongest_left is not None and np.isfinite(top[i]):
+                strongest_left.update(z=float(top[i]), milepost=(g.s0_m + i) / M_PER_MI)
             break
         rail, L = kinds[best[i]]
         s = g.s0_m + i
@@ -277,6 +281,7 @@ class Location:
     found_without: list[list[str]]
     near: np.ndarray
     groups: list[str]
+    strongest_left: dict = field(default_factory=dict)  # the best start not located
 
 
 def row_groups(res: pl.DataFrame) -> np.ndarray:
@@ -294,7 +299,9 @@ def locate(res: pl.DataFrame, z: np.ndarray, delta: np.ndarray, teeth: list[Toot
     max_n = max(1, int(np.ceil(MAX_PER_KM * span_km)))
     chan_group = np.array([f"{src}:{rail}" for (src, _), rail in zip(grid.channels,
                                                                       grid.rails, strict=True)])
-    full = peaks(grid, temps, np.ones(len(grid.channels), bool), threshold, max_n=max_n)
+    left: dict = {}
+    full = peaks(grid, temps, np.ones(len(grid.channels), bool), threshold, max_n=max_n,
+                 strongest_left=left)
     groups = sorted(set(chan_group))
     found_without: list[list[str]] = [[] for _ in full]
     for g in groups:
@@ -315,7 +322,7 @@ def locate(res: pl.DataFrame, z: np.ndarray, delta: np.ndarray, teeth: list[Toot
     for v, f in zip(voids, found_without, strict=True):
         inside = (mp >= v.milepost_start - reach) & (mp <= v.milepost_end + reach)
         near |= inside & np.isin(rg, f)
-    return Location(voids, found_without, near, groups)
+    return Location(voids, found_without, near, groups, left)
 
 
 def confirm_by_waveform(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v: np.ndarray,
@@ -344,7 +351,7 @@ def confirm_by_waveform(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v:
             keep_v.append(vd_)
             keep_f.append(ok)
             near |= inside & np.isin(rg, ok)
-    return Location(keep_v, keep_f, near, loc.groups)
+    return Location(keep_v, keep_f, near, loc.groups, loc.strongest_left)
 
 
 def interval_evidence(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v: np.ndarray,
