@@ -256,7 +256,9 @@ def report(results: list[dict]) -> str:
     clean = [r for r in results if r["part"] == "clean"]
     if clean:
         lines += ["## Clean seeds (false calls)", "", "| noise | seeds | false calls | "
-                  "largest reduction % (its CI low) | effects called |", "|---|---|---|---|---|"]
+                  "largest reduction % (its CI low) | effects called | void search: voids "
+                  "located / strongest start not located (median, max) |",
+                  "|---|---|---|---|---|---|"]
         for noise in NOISES:
             rs = [r for r in clean if r["noise"] == noise]
             if not rs:
@@ -265,9 +267,13 @@ def report(results: list[dict]) -> str:
                         for r in rs for e, row in r["rows"].items()
                         if row["reduction_pct"] is not None), default=None)
             called = [m for r in rs for m in r["missing"]]
+            zs = sorted(r["void_strongest_left_z"] for r in rs
+                        if r.get("void_strongest_left_z") is not None)
+            located = sum(r["voids"]["found"] for r in rs)
+            zcol = (f"{located} / {zs[len(zs) // 2]:.1f}, {zs[-1]:.1f}" if zs else f"{located} / -")
             lines.append(f"| {noise} | {len(rs)} | **{sum(bool(r['missing']) for r in rs)}** | "
                          + (f"{best[0]:.2f} ({best[1]:.2f}, {best[2]})" if best else "-")
-                         + f" | {', '.join(called) or '-'} |")
+                         + f" | {', '.join(called) or '-'} | {zcol} |")
         lines.append("")
     outside = [r for r in results if r["part"] == "outside"]
     if outside:
