@@ -19,8 +19,9 @@ every compared channel is learnt from the model itself, not assumed:
    error explained away before the next is looked for (``peaks``).
 3. **Honest windows.** The diagnosis judges a located void only on data that did not locate
    it: for every compared run and rail (a *group*), the scan is repeated without that group's
-   channels, and the group's rows are judged near the voids that scan finds
-   (``locate``). A void is therefore never judged on the noise that placed it; and a group
+   channels, and the group's rows are judged only near the voids whose statistic still stands
+   there without them (``LOCAL_THRESHOLD``: a test at one place, so far lower than the line's
+   ``THRESHOLD``; ``locate``). A void is never judged on the noise alone that placed it; and a group
    keeps a void only where the model's own void waveform fits the other groups' rows with a
    positive gap (``confirm_by_waveform``): the energy filter also finds a crossing the model
    gets wrong.
@@ -45,6 +46,8 @@ REACH_M = 25.0  # a template spans this before the tooth's start and after its e
 THRESHOLD = 10.0  # a located void: the normalised energy statistic at its peak (docs/lab.md)
 MAX_PER_KM = 4.0  # at most this many located voids per km (the strongest)
 MATCH_M = 3.0  # a leave-one-out location within this of a full one is the same void
+LOCAL_THRESHOLD = 3.5  # the leave-one-out confirmation: the statistic at a void already
+# located, not the line's maximum: about 60 starts and kinds tried, not the line's ~36,000
 CORE_M = (6.0, 40.0)  # a void's load error (95 % of a template's energy): from this before
 # its start to this after its end (the car's body and truck modes carry it a car length on)
 ENVELOPE_M = 3.0  # a template's energy is smoothed over this: where, not the exact waveform
@@ -290,7 +293,8 @@ def row_groups(res: pl.DataFrame) -> np.ndarray:
 
 
 def locate(res: pl.DataFrame, z: np.ndarray, delta: np.ndarray, teeth: list[Tooth],
-           reach_m: float = 15.0, threshold: float = THRESHOLD) -> Location:
+           reach_m: float = 15.0, threshold: float = THRESHOLD,
+           local_threshold: float = LOCAL_THRESHOLD) -> Location:
     """Voids located in the standardised residual ``z`` with the comb's response ``delta``
     (both per residual row), and the rows each group is judged on (module docstring)."""
     grid = binned(res, z)
@@ -306,11 +310,15 @@ def locate(res: pl.DataFrame, z: np.ndarray, delta: np.ndarray, teeth: list[Toot
     found_without: list[list[str]] = [[] for _ in full]
     for g in groups:
         use = chan_group != g
-        if not use.any():
+        if not use.any() or not full:
             continue
-        loo = peaks(grid, temps, use, threshold, max_n=max_n)
+        # without g's channels, does the statistic still stand where the void was located?
+        # A local test (LOCAL_THRESHOLD): the search over the whole line is done already
+        T = np.max(np.stack([t for t, _ in scan(grid, temps, use).values()]), axis=0)
         for k, v in enumerate(full):
-            if any(abs(w.milepost_start - v.milepost_start) * M_PER_MI <= MATCH_M for w in loo):
+            j = int(round(v.milepost_start * M_PER_MI - grid.s0_m))
+            lo, hi = max(0, j - int(MATCH_M)), min(T.size, j + int(MATCH_M) + 1)
+            if lo < hi and float(T[lo:hi].max()) >= local_threshold:
                 found_without[k].append(g)
     keep = [k for k, f in enumerate(found_without) if f]
     voids = [full[k] for k in keep]
