@@ -97,6 +97,22 @@ def write_bytes(path: Path, data: bytes, *, durable: bool = False) -> None:
         tmp.write_bytes(data)
 
 
+def write_page(text: str, path: str | Path) -> Path:
+    """An HTML page (or any text a user opens) written atomically: the old file or the new
+    one at ``path``, never half of one. A missing folder or a refusing file system is one
+    line (``TrackstiffError``)."""
+    from pipeline.errors import TrackstiffError
+
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise TrackstiffError(f"{path}: folder {path.parent} does not exist")
+    try:
+        write_bytes(path, text.encode("utf-8"))
+    except OSError as exc:
+        raise TrackstiffError(f"{path}: cannot write ({exc.strerror})") from None
+    return path
+
+
 def write_json(path: Path, obj: object, *, durable: bool = False) -> None:
     """``obj`` as indented JSON, written as a new file."""
     write_bytes(path, json.dumps(obj, indent=1, default=str).encode(), durable=durable)

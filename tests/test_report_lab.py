@@ -35,6 +35,7 @@ from report_page import _parse, _sql  # tests/report_page.py
 from pipeline.chain import ChainOptions, SurveyChain, assemble_step, diagnose_step
 from pipeline.lab.compare import worst_stretches
 from pipeline.report import data as rd
+from pipeline.report import fit as rfit
 from pipeline.report import lab
 from pipeline.report.build import ReportOptions, build_report, write_report
 from pipeline.survey import M_PER_MI
@@ -278,7 +279,7 @@ def test_sections_without_compares_say_so():
                                  "channel": pl.String, "unit": pl.String, "rail": pl.String,
                                  "milepost": pl.Float64, "measured": pl.Float64,
                                  "predicted": pl.Float64, "residual": pl.Float64})
-    fit = lab.model_fit_section(empty, lab.failing_stretches(empty))
+    fit = rfit.model_fit_section(empty, lab.failing_stretches(empty))
     assert "No compare is published" in fit.body and "<img" not in fit.body
     runs = pl.DataFrame({"model_run_id": ["a"], "kind": ["inversion"], "effects": [[]],
                          "params": ["{}"], "rmse": [None], "created_at": [None]},

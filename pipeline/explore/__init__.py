@@ -9,12 +9,10 @@ pyramid of min/max envelopes (:mod:`pipeline.explore.data`), drawn by BokehJS in
 
 from __future__ import annotations
 
-import contextlib
-import os
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
+from pipeline import fsio
 from pipeline.errors import TrackstiffError
 
 
@@ -47,15 +45,4 @@ def build_explorer(warehouse: str | Path, survey_id: str, *,
 
 def write_explorer(text: str, path: str | Path) -> Path:
     """Write the page atomically (temp file + rename)."""
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise TrackstiffError(f"{path}: folder {path.parent} does not exist")
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except OSError as exc:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise TrackstiffError(f"{path}: cannot write ({exc.strerror})") from None
-    return path
+    return fsio.write_page(text, path)

@@ -9,10 +9,7 @@ function of ``pipeline.report.sections``. A new section is a new step appended t
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -21,6 +18,7 @@ from pathlib import Path
 import polars as pl
 
 import pipeline
+from pipeline import fsio
 from pipeline.errors import TrackstiffError
 from pipeline.report import data as rd
 from pipeline.report import fit as rfit
@@ -294,15 +292,4 @@ def build_report(warehouse: str | Path, survey_id: str, *,
 
 def write_report(text: str, path: str | Path) -> Path:
     """Write the page atomically (temp file + rename: never half a report at ``path``)."""
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise TrackstiffError(f"{path}: folder {path.parent} does not exist")
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except OSError as exc:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise TrackstiffError(f"{path}: cannot write ({exc.strerror})") from None
-    return path
+    return fsio.write_page(text, path)

@@ -38,7 +38,6 @@ from matplotlib.ticker import ScalarFormatter
 from pipeline.anomalies import nearest_feature
 from pipeline.lab.compare import STRETCH_M, rmse_by_channel, worst_stretches
 from pipeline.report import html as h
-from pipeline.report.plots import segments
 from pipeline.survey import M_PER_MI
 
 N_STRETCHES = 5  # worst 100 m stretches shaded and listed per source
@@ -225,64 +224,6 @@ STRETCH_COLUMNS = (
     h.Column("channels", "channels"), h.Column("feature", "nearest feature"),
     h.Column("feature_distance_m", "distance (m)", fmt=h.fixed(1), numeric=True),
 )
-
-
-def model_fit_section(res: pl.DataFrame, stretches: pl.DataFrame, *, max_panel_mi: float = 5.0,
-                      dpi: int = h.DPI) -> h.Section:
-    """RMSE per channel, then per source and panel of at most ``max_panel_mi`` a figure of
-    measured against model (:func:`fig_model_fit`), and the failing stretches (``stretches``
-    from :func:`failing_stretches`; table id ``failing-stretches-table``)."""
-    title = "Measured against model"
-    if res.height == 0:
-        return h.Section("model-fit", title, h.paragraph(
-            "No compare is published for this survey: it has no extra deflection pass, no "
-            "validation run and no load channels in the main run's log, so there is nothing "
-            "to hold the model against.", note=True))
-    run_ids = ", ".join(sorted(res["model_run_id"].unique().to_list())) \
-        if "model_run_id" in res.columns else ""
-    body = h.paragraph(
-        "Every channel the survey measured besides the main run, against the model built from "
-        f"the main run (model run <code>{h.esc(run_ids)}</code>; "
-        "<code>residuals</code> view, about one sample per metre; method: "
-        "<code>docs/compare.md</code>). A pass's sensor reading h is predicted from the pass "
-        "car's load on the main run's foundation modulus; a validation run's wheel loads by "
-        "riding its car over the measured KE(x), and the main run's logged loads (source "
-        "<code>deflection</code>) by riding the survey's car, all 25 Hz low-passed. A "
-        "validation run is placed by its loads' correlation with the model's. Each "
-        "source's figure "
-        "shows its first channel and its worst other channel, then both residuals. Shaded and "
-        f"numbered: the source's {N_STRETCHES} worst {STRETCH_M:g} m stretches, ranked by the "
-        "residual's RMS there over the channel's whole-survey RMSE (so mm and kN rank alike).")
-    rmse = rmse_by_channel(res).with_columns(
-        rel=pl.col("rmse") / pl.col("measured_sd"))
-    body += h.table(rmse, [
-        h.Column("source", "source"), h.Column("channel", "channel"), h.Column("unit", "unit"),
-        h.Column("n", "samples", numeric=True),
-        h.Column("rmse", "RMSE", fmt=h.fixed(3), numeric=True),
-        h.Column("bias", "bias (mean residual)", fmt=h.fixed(3), numeric=True),
-        h.Column("measured_sd", "measured sd", fmt=h.fixed(3), numeric=True),
-        h.Column("rel", "RMSE / sd", fmt=h.fixed(3), numeric=True),
-    ], table_id="model-fit-rmse")
-    lo, hi = float(res["milepost"].min()), float(res["milepost"].max())
-    panels = segments(lo, hi, max_mi=max_panel_mi)
-    for source in sorted(res["source"].unique().to_list()):
-        mine = res.filter(pl.col("source") == source)
-        spans = stretches.filter(pl.col("source") == source)
-        channels = shown_channels(mine)
-        body += f"<h3>{h.esc(source)}</h3>"
-        for i, (a, b) in enumerate(panels, start=1):
-            if mine.filter(pl.col("milepost").is_between(a, b)).height < 2:
-                continue  # this source does not reach this panel
-            part = f" (panel {i} of {len(panels)})" if len(panels) > 1 else ""
-            cap = f"{source}: {', '.join(channels)}, mileposts {a:.3f}-{b:.3f}{part}"
-            fig = fig_model_fit(mine, spans, channels, window_mi=(a, b), title=cap)
-            body += h.figure(fig, h.esc(cap + "."), dpi=dpi)
-    body += "<h3>Failing stretches</h3>" + h.table(stretches, STRETCH_COLUMNS,
-                                                   table_id="failing-stretches-table")
-    return h.Section("model-fit", title, body)
-
-
-# ------------------------------------------------------------------------------ diagnosis
 
 
 def rank_candidates(diag: pl.DataFrame) -> pl.DataFrame:
