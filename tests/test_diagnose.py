@@ -269,3 +269,31 @@ def test_a_void_is_not_tried_beside_a_cubic_foundation_just_added():
     assert excluded_by("void", ["rail_profile", "cubic_foundation:y_c_mm=5"]) == "cubic_foundation"
     assert excluded_by("cubic_foundation", ["void:g_mm=1,intervals=[[1,2]]"]) == "void"
     assert excluded_by("void", ["rail_profile", "dynamic_load"]) is None
+
+
+def test_the_noise_survey_toml_states_changes_nothing(tmp_path):
+    """The lab measures the noise the data show (docs/lab.md): the same survey with its
+    AR(1) noise misstated in survey.toml (0.08 mm said, 0.15 mm coloured there) gets the same
+    noise floors and the same verdicts and figures as the one stating it."""
+    from pipeline import chain
+    from pipeline.synth import synth_survey
+
+    outs = []
+    for k, stated in enumerate((0.15, 0.08)):
+        root = synth_survey(tmp_path / f"in{k}", km=3.0, seed=14, hidden="rail_profile",
+                            noise_ar1=0.6, stated_noise_mm=stated, survey_id="SYN-14-NOISE")
+        assert f"noise_mm = {stated}" in (root / "survey.toml").read_text()
+        work = tmp_path / f"work{k}"
+        options = chain.ChainOptions()
+        for step in (chain.ingest_step, chain.align_step):
+            step(root, work)
+        chain.invert_step(root, work, options)
+        chain.compare_step(root, work, options)
+        outs.append(chain.diagnose_step(root, work, options, candidates=("rail_profile",),
+                                        n_boot=400, max_steps=1))
+    a, b = outs
+    assert [n["noise_floor"] for n in a["noise_floor"]] == [n["noise_floor"] for n in
+                                                             b["noise_floor"]]
+    assert [(r["verdict"], r["reduction_pct"]) for r in a["rows"]] == [
+        (r["verdict"], r["reduction_pct"]) for r in b["rows"]]
+    assert a["missing"] == ["rail_profile"]
