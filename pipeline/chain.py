@@ -1698,8 +1698,15 @@ def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, b
     rows = ",".join(f"[{lo:.7f},{hi:.7f}]" for lo, hi in sorted(intervals))
     located = dataclasses.replace(cand, extra=f"intervals=[{rows}]")
     channel_id = res.select(pl.struct("source", "channel").rank("dense")).to_series().to_numpy()
-    return located, near, dg.placebo_shifts(mp, channel_id, near), {
-        "intervals": found, "strongest_left": loc.strongest_left}
+    placebo = dg.placebo_shifts(mp, channel_id, near)
+    # the copies replay the waveform's sign test per window and group (diagnose.selected_rows)
+    mp_t = mp[placebo.template]
+    window = np.full(mp_t.size, -1, np.int64)
+    for k, v in enumerate(loc.voids):
+        window[(mp_t >= v.milepost_start - reach) & (mp_t <= v.milepost_end + reach)] = k
+    group_id = np.unique(vd.row_groups(res)[placebo.template], return_inverse=True)[1]
+    placebo = dataclasses.replace(placebo, window=window, select_group=group_id)
+    return located, near, placebo, {"intervals": found, "strongest_left": loc.strongest_left}
 
 
 def _diag_on_rows(base: pl.DataFrame, other: pl.DataFrame) -> np.ndarray:

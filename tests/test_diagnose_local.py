@@ -118,3 +118,22 @@ def test_void_inversion_inverts_the_hanging_tie_basin_and_is_winkler_at_the_base
     yw = two_wheel(u, P, EI, d_m, a_m)[0]
     np.testing.assert_allclose(base.supported_u_MPa(yw, base.basin_table_mm(P, EI, d_m, a_m)),
                                u, rtol=0.01)
+
+
+def test_placebo_copies_replay_the_waveform_sign_selection():
+    """A group's rows of a window stay in a copy only when the other groups' rows of that
+    window project positively on the pattern (as the search kept the real windows); rows of
+    no window (a survey.toml hint) always stay."""
+    from pipeline.lab.diagnose import selected_rows
+
+    window = np.array([0, 0, 0, 1, 1, -1])
+    group = np.array([0, 1, 1, 0, 1, 0])
+    proj = np.array([[+1.0, +2.0, -1.0, -3.0, +1.0, -5.0],   # window 0: others of g0 = +1
+                     [-4.0, -1.0, -1.0, +2.0, -1.0, -5.0]])  # window 1: others of g1 = +2
+    keep = selected_rows(proj, window, group)
+    # copy 0: g0 in w0 sees +1 (kept); g1 in w0 sees +1 (kept); g0 in w1 sees +1 (kept);
+    # g1 in w1 sees -3 (dropped); the hint row stays
+    assert keep[0].tolist() == [True, True, True, True, False, True]
+    # copy 1: g0 in w0 sees -2 (dropped); g1 in w0 sees -4 (dropped); g0 in w1 sees -1
+    # (dropped); g1 in w1 sees +2 (kept)
+    assert keep[1].tolist() == [False, False, False, False, True, True]

@@ -363,6 +363,10 @@ class Placebo:
     offsets_m: np.ndarray  # (D,)
     idx: np.ndarray  # (D, T)
     ok: np.ndarray  # (D, T)
+    # the selection the real windows went through, replayed on every copy (optional): each
+    # template row's window (-1: none, a window given, not selected) and selecting group
+    window: np.ndarray | None = None  # (T,) int
+    select_group: np.ndarray | None = None  # (T,) int
 
 
 def placebo_shifts(milepost: np.ndarray, channel: np.ndarray, near: np.ndarray,
@@ -413,11 +417,19 @@ def local_reductions(z: np.ndarray, v: np.ndarray, column: np.ndarray, folds: Fo
     fold, by non-negative least squares on the copy's rows that are fit track of the fold
     (``folds.fit``), then applied to the copy's rows that are test track of it: the same
     held-out design as the real windows get, on track where the effect is absent. NaN where a
-    group has no row in the copy."""
+    group has no row in the copy.
+
+    With ``placebo.window`` set, the copies go through the selection the real windows went
+    through: a group's rows of a window are kept only where the other groups' rows of that
+    window project positively on the pattern (``pipeline.lab.voids.confirm_by_waveform``'s
+    sign test, replayed), so that the copies are as favourable to the pattern as the windows
+    the search kept."""
     P = placebo
     c = column[P.template][None, :]
     Z = z[P.idx]
     W = v[P.idx] * P.ok
+    if P.window is not None and P.select_group is not None and P.window.size:
+        W = W * selected_rows(W * c * Z, P.window, P.select_group)
     wcz, wcc = W * c * Z, W * c * c
     test_fold = np.argmax(folds.test, axis=0)[P.idx]  # (D, T)
     b = np.zeros(Z.shape)
@@ -434,6 +446,22 @@ def local_reductions(z: np.ndarray, v: np.ndarray, column: np.ndarray, folds: Fo
     sa = (W * after ** 2) @ onehot
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(sb > 0, reduction_pct(sb, sa), np.nan)
+
+
+def selected_rows(proj: np.ndarray, window: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """(D, T) mask: row ``t`` of copy ``d`` is kept when the other groups' rows of its window
+    sum to a positive projection ``proj`` (weighted pattern x residual), or when its window is
+    -1 (not selected)."""
+    n_w, n_g = int(window.max()) + 1, int(group.max()) + 1
+    if n_w <= 0:
+        return np.ones(proj.shape, bool)
+    cell = np.where(window >= 0, window * n_g + group, n_w * n_g)
+    onehot = (cell[:, None] == np.arange(n_w * n_g + 1)[None, :]).astype(float)  # (T, C)
+    S = (proj @ onehot)[:, :-1].reshape(proj.shape[0], n_w, n_g)  # (D, W, G)
+    others = S.sum(axis=2, keepdims=True) - S  # the other groups of the window
+    w_safe, g_safe = np.maximum(window, 0), group
+    keep = others[:, w_safe, g_safe] > 0  # (D, T)
+    return keep | (window < 0)[None, :]
 
 
 def placebo_p(observed_pct: float, null_pct: np.ndarray, threshold_pct: float) -> float:
