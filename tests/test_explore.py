@@ -185,6 +185,25 @@ def test_diagnosis_without_intervals_or_with_odd_ones_is_tolerated():
     assert [(r["start"], r["end"]) for r in out] == [(1.9, 2.0)]
 
 
+def test_diagnosis_lanes_from_located_voids_and_described_structure():
+    """diagnosis.json as `trackstiff diagnose` writes it: the void search's intervals under
+    ``located`` and each structured source's worst stretches under ``where``."""
+    summary = {"located": {"void": {"intervals": [
+                   {"milepost_start": 10.0, "milepost_end": 10.002, "rail": "L"},
+                   {"milepost_start": 11.0, "milepost_end": 11.003, "hint": True}],
+                   "strongest_left": {"z": 7.1, "milepost": 12.0}}},
+               "unexplained": [{"source": "passes/P1", "where": [
+                   {"milepost_start": 13.0, "milepost_end": 13.5},
+                   {"milepost_start": 14.0, "milepost_end": 14.1}]}],
+               "unexplained_structure": {"passes/P1": {"where": []}}}
+    rows = [{"effect": "void", "verdict": "missing", "params": "{}"}]
+    out = xd.diagnosis_intervals(summary, rows)
+    located = [(r["start"], r["label"]) for r in out if r["kind"] == "located"]
+    assert located == [(10.0, "void (missing)"), (11.0, "void (missing)")]
+    stretches = [(r["start"], r["end"]) for r in out if r["kind"] == "unexplained"]
+    assert stretches == [(13.0, 13.5), (14.0, 14.1)]
+
+
 def test_pyramid_reductions_and_quantisation_on_closed_forms():
     v = np.array([1.0, 5.0, np.nan, 3.0, 2.0, 2.0, 2.0, 2.0, 7.0])
     n = np.array([1, 3, 0, 2, 1, 1, 1, 1, 4])

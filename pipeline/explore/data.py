@@ -240,15 +240,26 @@ def diagnosis_intervals(summary: dict | None, rows: list[dict]) -> list[dict]:
                 out.append({"lane": "diagnosis: located", "start": span[0], "end": span[1],
                             "label": f"{row.get('effect')} ({row.get('verdict') or 'located'})",
                             "kind": "located"})
+    verdicts = {r.get("effect"): r.get("verdict") for r in (rows or summary.get("rows") or [])
+                if isinstance(r, dict)}
+    located = summary.get("located") if isinstance(summary.get("located"), dict) else {}
+    for effect, rec in located.items():  # diagnosis.json: {effect: {"intervals": [...]}}
+        for item in (rec or {}).get("intervals") or [] if isinstance(rec, dict) else []:
+            span = _span(item)
+            if span:
+                out.append({"lane": "diagnosis: located", "start": span[0], "end": span[1],
+                            "label": f"{effect} ({verdicts.get(effect) or 'located'})",
+                            "kind": "located"})
     for item in summary.get("unexplained") or []:
-        span = _span(item)
-        if span:
-            what = (item.get("source") or item.get("note") or "") if isinstance(item, dict) \
-                else ""
+        what = (item.get("source") or item.get("note") or "") if isinstance(item, dict) else ""
+        # one span per entry (older diagnoses), or its worst stretches (``where``)
+        spans = [_span(item)] + [_span(w) for w in (item.get("where") or [] if isinstance(
+            item, dict) else [])]
+        for span in filter(None, spans):
             out.append({"lane": "diagnosis: unexplained", "start": span[0], "end": span[1],
                         "label": f"unexplained {what}".strip(), "kind": "unexplained"})
     for source, sig in (summary.get("unexplained_structure") or {}).items():
-        for w in (sig or {}).get("worst_stretches") or []:
+        for w in (sig or {}).get("worst_stretches") or []:  # older diagnoses
             span = _span(w)
             if span:
                 out.append({"lane": "diagnosis: unexplained", "start": span[0], "end": span[1],
