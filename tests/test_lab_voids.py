@@ -169,3 +169,19 @@ def test_void_spec_round_trips_through_the_effect():
     effect = make_effects([vd.void_spec(located, 1.2, 0.2)])[0]
     assert effect["g_mm"] == pytest.approx(1.2) and effect["alpha"] == pytest.approx(0.2)
     assert effect.intervals == ((100.1, 100.1025, 1.2, 1.2),)
+
+
+def test_a_located_void_row_says_where_and_with_what_evidence():
+    """The published row's note lists every located interval: mileposts, length and rail,
+    its own gap and the RMS near it before and after (what issue 11 asks a row to carry)."""
+    from pipeline.lab.stepwise import located_text
+
+    record = {"intervals": [
+        {"milepost_start": 205.65087, "milepost_end": 205.65336, "length_m": 4.0,
+         "rail": "both", "g_mm": 1.443, "rms_before_noise_units": 1.898,
+         "rms_after_noise_units": 1.026},
+        {"milepost_start": 206.1, "milepost_end": 206.102, "hint": True}]}
+    assert located_text(record) == (
+        "located: 205.65087-205.65336 (4 m both, g 1.44 mm, RMS 1.90 -> 1.03); "
+        "206.10000-206.10200 (survey.toml hint)")
+    assert located_text({"intervals": []}) == ""

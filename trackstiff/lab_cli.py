@@ -188,6 +188,10 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             what = ("survey.toml hint" if v.get("hint") else
                     f"{v['length_m']:.0f} m, {v['rail']}, statistic {v['z']:.1f}, found "
                     f"without {len(v['found_without'])} run/rail group(s)")
+            if v.get("g_mm") is not None:
+                what += (f"; its own gap {v['g_mm']:.2f} mm, RMS near it "
+                         f"{v['rms_before_noise_units']:.2f} -> "
+                         f"{v['rms_after_noise_units']:.2f} x floor")
             say(f"{effect} located at mileposts {v['milepost_start']:.5f}-"
                  f"{v['milepost_end']:.5f} ({what})")
     say(f"({summary['evaluations']} model evaluations in {summary['seconds']:.0f} s; rows in "

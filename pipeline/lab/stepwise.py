@@ -157,6 +157,8 @@ class ForwardStepwise:
                     located[r["effect"]] = self._evidence(base, z, j["tried"],
                                                           located[r["effect"]])
                     r["located"] = located[r["effect"]]
+                    r["note"] = "; ".join(filter(None, [r.get("note"),
+                                                        located_text(r["located"])]))
             winners = [(r, j) for r, j in zip(step_rows, judged, strict=False)
                        if r["verdict"] == "missing"]
             steps.append({"step": step, "effects": list(current),
@@ -237,6 +239,23 @@ class ForwardStepwise:
             if any(j["tried"] is c and j["pass"] for j in now):
                 best = max(best if best is not None else -np.inf, c.held.reduction_pct)
         return [swap.get(id(t), t) for t in tried], deferred, extra
+
+
+def located_text(record: dict) -> str:
+    """A located local effect's intervals for its row's note: milepost start-end (mi),
+    length and rail, its own gap (mm) and the RMS near it before -> after (noise-floor
+    units): the evidence for each, readable in the published view."""
+    parts = []
+    for v in record.get("intervals", []):
+        if v.get("hint"):
+            where = "survey.toml hint"
+        else:
+            where = f"{v.get('length_m', 0):.0f} m {v.get('rail', '?')}"
+        g = f", g {v['g_mm']:.2f} mm" if v.get("g_mm") is not None else ""
+        rms = (f", RMS {v['rms_before_noise_units']:.2f} -> {v['rms_after_noise_units']:.2f}"
+               if v.get("rms_before_noise_units") is not None else "")
+        parts.append(f"{v['milepost_start']:.5f}-{v['milepost_end']:.5f} ({where}{g}{rms})")
+    return ("located: " + "; ".join(parts)) if parts else ""
 
 
 def lab_conclusion(added: list[str], unexplained: list[dict]) -> str:
