@@ -1831,7 +1831,7 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     z_final = np.nan_to_num(r_final * inv_final)
     signature = dg.structure_signature(res, z_final, _diag_covariates(work, res))
     unexplained = describe_structure(res, z_final)
-    conclusion = lab_conclusion(added, unexplained)
+    conclusion = lab_conclusion(added, unexplained, out.located)
     frame = wh.DIAGNOSIS.conform(pl.DataFrame(rows, infer_schema_length=None).with_columns(
         survey_id=pl.lit(cfg.survey_id), line_id=pl.lit(cfg.line_id),
         model_run_id=pl.lit(run_id), created_at=pl.lit(created)))

@@ -79,3 +79,12 @@ def test_the_conclusion_never_hides_structure():
     assert lab_conclusion(["void:g_mm=1"], un).startswith("missing: void; unexplained")
     white = frame({"passes/P1": rng.standard_normal(N)})
     assert st.describe(white, white["residual"].to_numpy()) == []
+    # stretches a local search located but could not support are said, with where
+    located = {"void": {"intervals": [
+        {"milepost_start": 10.0, "milepost_end": 10.002, "rms_before_noise_units": 1.9},
+        {"milepost_start": 11.0, "milepost_end": 11.002, "rms_before_noise_units": 1.1}]}}
+    text = lab_conclusion([], [], located)
+    assert text == ("1 stretch(es) with a local error up to 1.90x the noise floor at "
+                    "mileposts 10.0000-10.0020: located by the void search, not supported "
+                    "as voids (unexplained)")
+    assert lab_conclusion(["void:g_mm=1"], [], located) == "missing: void"

@@ -258,19 +258,37 @@ def located_text(record: dict) -> str:
     return ("located: " + "; ".join(parts)) if parts else ""
 
 
-def lab_conclusion(added: list[str], unexplained: list[dict]) -> str:
+def lab_conclusion(added: list[str], unexplained: list[dict],
+                   located: dict | None = None) -> str:
     """The diagnosis in one sentence: the effects found missing, then what structure the
-    residual still has (``pipeline.lab.structure``); "no missing effect detected" only when
-    nothing was found and every source is at its floor or white."""
+    residual still has (``pipeline.lab.structure``), then the stretches a local search
+    located but could not support (``located``: their local error stays, and where it is is
+    said); "no missing effect detected" only when nothing was found, every source is at its
+    floor or white, and nothing local stands out."""
     from pipeline.lab.structure import sentence
 
     names = [a.split(":")[0] for a in added]
-    head = ("missing: " + ", ".join(names)) if names else ""
-    if not unexplained:
-        return head or "no missing effect detected"
-    rest = sentence(unexplained[0])
-    if len(unexplained) > 1:
-        rest += f" (and in {len(unexplained) - 1} more source(s))"
-    if head:
-        return f"{head}; {rest}"
-    return f"no catalogue effect explains the remaining error; {rest}"
+    parts = [("missing: " + ", ".join(names))] if names else []
+    if unexplained:
+        rest = sentence(unexplained[0])
+        if len(unexplained) > 1:
+            rest += f" (and in {len(unexplained) - 1} more source(s))"
+        parts.append(rest if names else
+                     f"no catalogue effect explains the remaining error; {rest}")
+    for effect, rec in (located or {}).items():
+        if effect in names:
+            continue
+        local = [v for v in rec.get("intervals", [])
+                 if (v.get("rms_before_noise_units") or 0) > RMS_RATIO_LOCAL]
+        if local:
+            worst = max(v["rms_before_noise_units"] for v in local)
+            where = ", ".join(f"{v['milepost_start']:.4f}-{v['milepost_end']:.4f}"
+                              for v in sorted(local, key=lambda v: -v["rms_before_noise_units"])
+                              [:3])
+            parts.append(f"{len(local)} stretch(es) with a local error up to {worst:.2f}x the "
+                         f"noise floor at mileposts {where}: located by the {effect} search, "
+                         f"not supported as {effect}s (unexplained)")
+    return "; ".join(parts) or "no missing effect detected"
+
+
+RMS_RATIO_LOCAL = 1.25  # a located stretch whose error near it stays above this many floors
