@@ -226,11 +226,15 @@ def repair(warehouse: str | Path, *, progress=None) -> RepairReport:
             elif p.kind in ("foreign", "leftover"):
                 _move_foreign(warehouse, p.path)
                 rep.moved.append(p.path)
-        current = {sid for sid in rebuild if _is_current(m, sid, rebuild[sid])}
-        stale = [sid for sid in rebuild if sid not in current]
-        if stale:  # a damaged snapshot cannot be rebuilt (its inputs may be gone): forget it
-            dropped = {r["publication"] for r in m["retired"]
-                       if any(f in rebuild[r["survey_id"]] for f in _paths(r))}
+        # a survey's damaged files of its current publication are rebuilt; those of a
+        # replaced one (a snapshot kept for open readers) cannot be (its inputs may be
+        # gone): the snapshot is forgotten
+        live = {sid: set(_paths(m["surveys"][sid])) for sid in rebuild if sid in m["surveys"]}
+        snapshot = {p for sid, ps in rebuild.items() for p in ps if p not in live.get(sid, ())}
+        rebuild = {sid: [p for p in ps if p in live.get(sid, ())] for sid, ps in rebuild.items()}
+        current = {sid for sid, ps in rebuild.items() if ps}
+        if snapshot:
+            dropped = {r["publication"] for r in m["retired"] if set(_paths(r)) & snapshot}
             commit(warehouse, {**m, "retired": [r for r in m["retired"]
                                                 if r["publication"] not in dropped]})
             rep.dropped += sorted(dropped)
@@ -245,11 +249,6 @@ def repair(warehouse: str | Path, *, progress=None) -> RepairReport:
 
 def _paths(entry: dict) -> list[str]:
     return [f["path"] for parts in entry["files"].values() for f in parts]
-
-
-def _is_current(m: dict, sid: str, paths: list[str]) -> bool:
-    entry = m["surveys"].get(sid)
-    return entry is not None and bool(set(paths) & set(_paths(entry)))
 
 
 def _repair_generation(warehouse: Path, rep: RepairReport) -> None:

@@ -281,6 +281,33 @@ def test_a_second_run_of_the_same_survey_waits_for_the_first(tmp_path):
         assert other  # one lock per survey: another survey is not held up
 
 
+def test_repair_forgets_a_damaged_snapshot_beside_other_surveys(tmp_path, capsys):
+    """A damaged file of a replaced publication (a snapshot kept for open readers) of one
+    survey, with another survey published beside it: repair forgets that snapshot (its
+    inputs may be gone), in one line, and the current publications stay whole (a KeyError
+    traceback before, found by a newcomer's walkthrough)."""
+    wh = _warehouse(tmp_path)
+    fault_ops.publish_staged(wh, fault_ops.stage(wh / "_work" / "S1" / "k9", "S1", "k9", 7))
+    fault_ops.publish_staged(wh, fault_ops.stage(wh / "_work" / "S2" / "k8", "S2", "k8", 3))
+    for sid, key in (("S1", "k1"), ("S1", "k3"), ("S2", "k2")):  # pruned, as runs do
+        shutil.rmtree(wh / "_work" / sid / key)
+    m = read_manifest(wh)
+    [old] = [r for r in m["retired"] if r["survey_id"] == "S1"][-1:]
+    path = wh / old["files"]["stiffness"][0]["path"]
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    assert any(p.kind == "damaged" for p in verify(wh))
+    current = {sid: e["publication"] for sid, e in m["surveys"].items()}
+    assert main(["verify", "--repair", "--warehouse", str(wh)]) == 0
+    out = capsys.readouterr()
+    assert "snapshots dropped" in out.out and old["publication"] in out.out and not out.err
+    after = read_manifest(wh)
+    assert old["publication"] not in {r["publication"] for r in after["retired"]}
+    assert {sid: e["publication"] for sid, e in after["surveys"].items()} == current
+    assert verify(wh) == []
+
+
 def test_an_open_reader_keeps_its_snapshot_across_publications(tmp_path):
     wh = _warehouse(tmp_path)
     held = connect_readonly(wh)
