@@ -57,6 +57,9 @@ def main() -> int:
         dest = OUT / "truth"
         dest.mkdir(exist_ok=True)
         shutil.move(truth, dest / truth.name)
+        toml = OUT / truth.name.removesuffix(".truth.json") / "survey.toml"
+        toml.write_text(toml.read_text().replace(f"truth in ../{truth.name}",
+                                                 f"truth in ../truth/{truth.name}", 1))
     size = sum(p.stat().st_size for p in OUT.rglob("*") if p.is_file())
     print(f"data_samples: {size / 1e6:.2f} MB")
     return 0 if size <= 5e6 else 1

@@ -109,8 +109,8 @@ def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[s
                 say(f"{r['survey_id']}: {r['status']}")
                 if r["status"] == "published":
                     record_lab(warehouse, r["survey_id"], r.get("key"), "run")
-    say(f"{n_done} published, {n_unchanged} unchanged, {n_failed} failed, "
-         f"in {time.perf_counter() - t0:.1f} s")
+    say(f"{n_done} published, {n_unchanged} unchanged, {n_failed - n_other} refused for "
+        f"their input, {n_other} failed, in {time.perf_counter() - t0:.1f} s")
     damaged = cheap_verify(warehouse, scrub_gb)
     return EXIT_FAILED if n_other or damaged else EXIT_USER_ERROR if n_failed else 0
 
