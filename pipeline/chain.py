@@ -1680,7 +1680,8 @@ def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, b
         column = z - np.where(np.isfinite(r), r, z)
         loc = vd.confirm_by_waveform(res, z, column, base.v, loc, VOID_REACH_M)
     found = [{"milepost_start": v.milepost_start, "milepost_end": v.milepost_end,
-              "length_m": v.length_m, "rail": v.rail, "z": v.z, "g_mm_scan": v.g_mm,
+              "length_m": v.length_m, "rail": v.rail, "z": v.z, "z_waveform": v.z_signed,
+              "g_mm_scan": v.g_mm,
               "found_without": f} for v, f in zip(loc.voids, loc.found_without, strict=True)]
     near = loc.near.copy()
     intervals = [(v.milepost_start, v.milepost_end) for v in loc.voids]
@@ -1693,8 +1694,14 @@ def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, b
         best = loc.strongest_left
         short = (f"; the strongest stretch, at milepost {best['milepost']:.4f}, scored "
                  f"{best['z']:.1f}" if best else "")
-        return ("no void located: no energy-filter peak above "
-                f"{vd.THRESHOLD:g} in the data of two groups or more{short}")
+        limit = loc.smallest_gap_mm.get(4.0)
+        under = (f"; a 4 m void under about {limit:.1f} mm of gap cannot be located on this "
+                 "survey" if limit is not None and np.isfinite(limit) else "")
+        if under and not (res["unit"] == "kN").any():
+            under += " (a validation run's wheel loads would see far smaller ones)"
+        return ("no void located: no energy or waveform peak above its threshold "
+                f"({vd.THRESHOLD:g}, {vd.SIGNED_THRESHOLD:g}) in the data of two groups or "
+                f"more{short}{under}")
     rows = ",".join(f"[{lo:.7f},{hi:.7f}]" for lo, hi in sorted(intervals))
     located = dataclasses.replace(cand, extra=f"intervals=[{rows}]")
     channel_id = res.select(pl.struct("source", "channel").rank("dense")).to_series().to_numpy()
@@ -1706,7 +1713,9 @@ def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, b
         window[(mp_t >= v.milepost_start - reach) & (mp_t <= v.milepost_end + reach)] = k
     group_id = np.unique(vd.row_groups(res)[placebo.template], return_inverse=True)[1]
     placebo = dataclasses.replace(placebo, window=window, select_group=group_id)
-    return located, near, placebo, {"intervals": found, "strongest_left": loc.strongest_left}
+    return located, near, placebo, {
+        "intervals": found, "strongest_left": loc.strongest_left,
+        "smallest_gap_mm": {f"{L:g} m": round(g, 2) for L, g in loc.smallest_gap_mm.items()}}
 
 
 def _diag_on_rows(base: pl.DataFrame, other: pl.DataFrame) -> np.ndarray:

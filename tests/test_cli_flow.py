@@ -127,3 +127,24 @@ def test_manifest_records_content_hash(published):
     entry = manifest["surveys"]["HO-A6687EE305"]
     (sha,) = _sql(published, "select content_sha256 from surveys")[0]
     assert entry["content_sha256"] == sha and len(sha) == 64
+
+
+def test_an_unchanged_survey_is_skipped_without_starting_a_flow(published, example_dir,
+                                                                 capsys, monkeypatch):
+    """A re-run of an unchanged survey is answered before Prefect: no flow runs (Prefect's
+    temporary server would take 10 s to start just to say "skipped"), and the answer is the
+    flow's own ("skipped"); with --force the flow runs."""
+    import flows.survey
+
+    calls = []
+
+    def no_flow(*args, **kwargs):
+        calls.append(args)
+        raise AssertionError("a flow ran for an unchanged survey")
+
+    monkeypatch.setattr(flows.survey, "process_survey", no_flow)
+    assert main(["run", str(example_dir), "--warehouse", str(published)]) == 0
+    assert "skipped (unchanged since its last publication)" in capsys.readouterr().out
+    assert not calls
+    with pytest.raises(AssertionError, match="a flow ran"):
+        main(["run", str(example_dir), "--warehouse", str(published), "--force"])

@@ -1,6 +1,7 @@
 """Voids located from the residuals (``pipeline.lab.voids``), on residual frames built here
 with a known void response: the comb's templates recover that response, the energy filter
-puts every void at its start, a strong void's side lobes are explained away, pure noise
+and the waveform filter put every void at its start (the waveform the weak ones the
+energy misses), a strong void's side lobes are explained away, pure noise
 (white or coloured) locates nothing, and a group is never judged near a void that only its
 own data located."""
 
@@ -106,6 +107,53 @@ def test_voids_are_located_at_their_start_without_side_lobes(comb_setup):
     assert len(got) == 3, got
     for (s0, L, _), (g0, gl) in zip(true, got, strict=True):
         assert abs(g0 - s0) <= 1 and abs((g0 + gl) - (s0 + L)) <= 1
+
+
+def test_a_void_too_weak_for_the_energy_filter_is_located_by_its_waveform(comb_setup):
+    """A 6 m void at 0.6 of the template's size, six noise draws: its energy statistic (which
+    grows with the square of the gap) passes its threshold in 3 of them, the waveform
+    statistic (which grows with the gap) in all six, and each time the void is placed
+    with both ends on its own (1 m bins). With only the energy filter, 3 of 6."""
+    s_m, teeth, res0, d = comb_setup
+    found_both, found_energy = 0, 0
+    for seed in range(6):
+        res = frame(residual(np.random.default_rng(seed), s_m, [(1900.0, 6.0, "both")],
+                             amp=0.6), s_m)
+        z = res["residual"].to_numpy()
+        got = [(round((v.milepost_start - MP0) * M_PER_MI), v.length_m)
+               for v in vd.locate(res, z, d, teeth).voids]
+        found_both += got == [(1900, 6.0)]
+        grid = vd.binned(res, z)
+        energy = vd.peaks(grid, vd.templates(grid, d, teeth), np.ones(len(CHANNELS), bool),
+                          signed_threshold=np.inf)
+        found_energy += len(energy) == 1
+    assert found_both == 6
+    assert found_energy == 3
+
+
+def test_the_smallest_locatable_void_is_where_its_statistic_reaches_the_threshold(comb_setup):
+    """The survey's stated detection limit (``Waveform.limit``, reported as the smallest
+    locatable gap) is the amplitude at which a void's waveform statistic reaches
+    ``SIGNED_THRESHOLD``: over 12 noise draws a void of exactly that amplitude scores 9 on
+    average (within 0.6, about twice the mean's standard error for the statistic's unit
+    spread), and the limit doubles when the noise does (to 5 %: a scale, not a constant)."""
+    s_m, teeth, res0, d = comb_setup
+    every = np.ones(len(CHANNELS), bool)
+    scores, ratios = [], []
+    for seed in range(12):
+        r = residual(np.random.default_rng(100 + seed), s_m, [])
+        grid = vd.binned(frame(r, s_m), frame(r, s_m)["residual"].to_numpy())
+        temps = vd.templates(grid, d, teeth)
+        limit = vd.signed_scan(grid, temps, every)[("L", 6.0)].limit
+        loud = {k: 2.0 * v for k, v in r.items()}
+        grid2 = vd.binned(frame(loud, s_m), frame(loud, s_m)["residual"].to_numpy())
+        ratios.append(vd.signed_scan(grid2, temps, every)[("L", 6.0)].limit / limit)
+        withv = {k: v + place(s_m, [(1900.0, 6.0, "L")], limit)[k] for k, v in r.items()}
+        res = frame(withv, s_m)
+        T = vd.signed_scan(vd.binned(res, res["residual"].to_numpy()), temps, every)
+        scores.append(float(T[("L", 6.0)].T[1900]))
+    assert abs(np.mean(scores) - vd.SIGNED_THRESHOLD) < 0.6, scores
+    np.testing.assert_allclose(ratios, 2.0, rtol=0.05)
 
 
 @pytest.mark.parametrize("phi", [0.0, 0.6])

@@ -24,6 +24,7 @@ from trackstiff.common import (
     effect_specs,
     exit_code,
     module_paths,
+    published_unchanged,
     say,
     warn,
     writable,
@@ -59,7 +60,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_options(args.inversion, effects, modules)
     from pipeline.survey import open_survey
 
-    open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
+    folder = open_survey(args.survey_dir)  # fail fast, before Prefect starts, on a broken folder
+    if not args.force and published_unchanged(folder, args.warehouse, args.inversion,
+                                              effects, modules):
+        # the flow would skip it too: no Prefect for work that needs no flow
+        say(f"{folder.config.survey_id}: skipped (unchanged since its last publication) -> "
+            f"{args.warehouse}")
+        return 0
     from flows.survey import process_survey
 
     writable(args.warehouse)

@@ -75,3 +75,20 @@ def warn(survey_id: str, warnings_: list[str]) -> None:
 
     for w in warnings_:
         print(f"trackstiff: {survey_id}: warning: {w}", file=sys.stderr)
+
+
+def published_unchanged(folder, warehouse: Path, inversion: str, effects: list[str],
+                        modules: list[str]) -> str | None:
+    """The processing key of the survey ``folder`` if it is published in ``warehouse`` with
+    this content, these options and this code, else None (the flow's own test, made here
+    without Prefect: work that needs no flow starts none)."""
+    from pipeline.chain import ChainOptions, processing_key
+    from pipeline.survey import content_sha256
+    from pipeline.warehouse import published_key
+
+    if not Path(warehouse).is_dir():
+        return None
+    options = ChainOptions(inversion=inversion, effects=tuple(effects),
+                           effect_modules=tuple(modules))
+    key = processing_key(content_sha256(folder.root), options)
+    return key if published_key(Path(warehouse), folder.config.survey_id) == key else None

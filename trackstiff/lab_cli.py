@@ -15,6 +15,7 @@ from trackstiff.common import (
     exit_code,
     manifest_entry,
     module_paths,
+    published_unchanged,
     say,
 )
 
@@ -28,8 +29,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.effects is not None:
         check_options(args.inversion or "winkler", effect_specs(args.effects),
                        module_paths(args.effects_module))
-    from flows.survey import process_survey
-
     entry = manifest_entry(args.warehouse, args.survey_id)
     source = Path(entry["source_dir"])
     if not (source / "survey.toml").exists():
@@ -42,15 +41,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
     modules = module_paths(args.effects_module) or list(options.get("effect_modules", []))
     inversion = args.inversion or options.get("inversion", "winkler")
     check_options(inversion, effects, modules)
-    state = process_survey(str(source), str(args.warehouse), inversion, effects,
-                           effect_modules=modules, return_state=True)
-    if state.is_failed():
-        print(f"trackstiff: {state.message}", file=sys.stderr)
-        return exit_code(state)
-    res = state.result()
-    cmp = json.loads((work_root / res["key"][:16] / "compare.json").read_text())
+    from pipeline.survey import open_survey
+
+    key = published_unchanged(open_survey(source), args.warehouse, inversion, effects, modules)
+    if key is None or not (work_root / key[:16] / "compare.json").exists():
+        # a model run not made yet: the flow makes and publishes it (cached steps skip)
+        from flows.survey import process_survey
+
+        state = process_survey(str(source), str(args.warehouse), inversion, effects,
+                               effect_modules=modules, return_state=True)
+        if state.is_failed():
+            print(f"trackstiff: {state.message}", file=sys.stderr)
+            return exit_code(state)
+        key = state.result()["key"]
+    cmp = json.loads((work_root / key[:16] / "compare.json").read_text())
     print_compare(cmp, effects)
-    record_lab(args.warehouse, args.survey_id, res["key"], "compare")
+    record_lab(args.warehouse, args.survey_id, key, "compare")
     print_change(args.warehouse, args.survey_id)
     return 0
 
@@ -186,7 +192,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     for effect, rec in summary.get("located", {}).items():
         for v in rec.get("intervals", []):
             what = ("survey.toml hint" if v.get("hint") else
-                    f"{v['length_m']:.0f} m, {v['rail']}, statistic {v['z']:.1f}, found "
+                    f"{v['length_m']:.0f} m, {v['rail']}, statistics {v['z']:.1f} energy "
+                    f"and {v.get('z_waveform', float('nan')):.1f} waveform, found "
                     f"without {len(v['found_without'])} run/rail group(s)")
             if v.get("g_mm") is not None:
                 what += (f"; its own gap {v['g_mm']:.2f} mm, RMS near it "

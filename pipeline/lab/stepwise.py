@@ -255,7 +255,10 @@ def located_text(record: dict) -> str:
         rms = (f", RMS {v['rms_before_noise_units']:.2f} -> {v['rms_after_noise_units']:.2f}"
                if v.get("rms_before_noise_units") is not None else "")
         parts.append(f"{v['milepost_start']:.5f}-{v['milepost_end']:.5f} ({where}{g}{rms})")
-    return ("located: " + "; ".join(parts)) if parts else ""
+    limit = record.get("smallest_gap_mm", {}).get("4 m")
+    under = (f" (a 4 m void under about {limit:.1f} mm of gap is not locatable on this survey)"
+             if parts and limit is not None else "")
+    return ("located: " + "; ".join(parts) + under) if parts else ""
 
 
 def lab_conclusion(added: list[str], unexplained: list[dict],

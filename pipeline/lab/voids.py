@@ -6,7 +6,7 @@ validation run (another car, another speed) see a soft-then-stiff spring. How a 
 every compared channel is learnt from the model itself, not assumed:
 
 1. **A comb.** One model run with short voids laid every ``COMB_SPACING_M`` along the line
-   (``comb``): lengths 2, 4 and 8 m, on the left or the right rail in turn, gap
+   (``comb``): lengths 2, 4, 6 and 8 m, on the left or the right rail in turn, gap
    ``COMB_GAP_MM``. Its change of every prediction, standardised (noise-floor units), is the
    response of each channel to a void of each kind; averaged over the teeth of a kind and
    read relative to the tooth's start, it is that kind's **template** (``templates``).
@@ -32,6 +32,7 @@ Units: mileposts in mi, positions in m, gaps in mm, statistics dimensionless.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import polars as pl
@@ -39,11 +40,13 @@ import polars as pl
 from pipeline.survey import M_PER_MI
 
 COMB_SPACING_M = 120.0  # teeth far enough apart that a car's response to one has died out
-COMB_LENGTHS_M = (2.0, 4.0, 8.0)  # the hanging-tie stretches looked for (3-13 ties)
+COMB_LENGTHS_M = (2.0, 4.0, 6.0, 8.0)  # the hanging-tie stretches looked for (3-13 ties)
 COMB_GAP_MM = 1.5  # the teeth's gap: a mid-range void, well inside the linear response
 COMB_EDGE_M = 40.0  # no tooth this close to the compared span's ends
 REACH_M = 25.0  # a template spans this before the tooth's start and after its end
 THRESHOLD = 10.0  # a located void: the normalised energy statistic at its peak (docs/lab.md)
+SIGNED_THRESHOLD = 9.0  # or the normalised waveform statistic (clean surveys' maxima: <= 8.2)
+REFINE_M = (15, 10)  # a void's start is looked for this far before / after the energy's peak
 MAX_PER_KM = 4.0  # at most this many located voids per km (the strongest)
 MATCH_M = 3.0  # a leave-one-out location within this of a full one is the same void
 LOCAL_THRESHOLD = 3.5  # the leave-one-out confirmation: the statistic at a void already
@@ -75,6 +78,8 @@ class Located:
     length_m: float
     z: float
     g_mm: float
+    z_signed: float = 0.0  # the waveform statistic at the located start
+    detected_mp: float | None = None  # where the detection peaked (mi; the energy's peak)
 
 
 def comb(mp_lo: float, mp_hi: float, spacing_m: float = COMB_SPACING_M,
@@ -230,47 +235,124 @@ def scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.ndarray
     return out
 
 
+class Waveform(NamedTuple):
+    """One kind's waveform filter over the line (per start bin): ``T`` the normalised
+    statistic, ``amp`` the least-squares amplitude and ``raw`` the statistic before
+    normalisation; ``limit`` the amplitude at which a void at a typical start (median
+    coverage) would reach ``SIGNED_THRESHOLD``: the smallest void this survey can locate
+    (all amplitudes in multiples of the comb's gap)."""
+
+    T: np.ndarray
+    amp: np.ndarray
+    raw: np.ndarray
+    limit: float
+
+
+def signed_scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.ndarray,
+                reach_m: float = REACH_M
+                ) -> dict[tuple[str, float], Waveform]:
+    """Waveform (matched) filter of every kind over the channels ``use`` (:class:`Waveform`).
+
+    With ``a = sum W Z t`` and ``b = sum W t^2`` over the channels and offsets (``t`` the
+    kind's template, signed), ``a / sqrt(b)`` is N(0, 1) for white unit noise; it is centred
+    and scaled by its own median and upper spread over the line, as in :func:`scan`. Where
+    the model's waveform is right to the metre this is the sharper test (its statistic grows
+    with the gap, the energy's with its square) and it places the void's start; where the
+    waveform is wrong (another car, sharper edges) the energy filter still finds the void,
+    so both are kept (:func:`peaks`)."""
+    from scipy.signal import correlate
+
+    R = int(reach_m)
+    n = grid.Z.shape[1]
+    ZW = grid.W * grid.Z
+    out = {}
+    for kind, t in temps.items():
+        a = np.zeros(n)
+        b = np.zeros(n)
+        for c in np.flatnonzero(use):
+            if not np.any(t[c]):
+                continue
+            a += correlate(np.pad(ZW[c], (R, t[c].size)), t[c], mode="valid")[:n]
+            b += correlate(np.pad(grid.W[c], (R, t[c].size)), t[c] ** 2, mode="valid")[:n]
+        ok = b > 0.5 * float(np.median(b[b > 0])) if np.any(b > 0) else np.zeros(n, bool)
+        s = np.where(ok, a / np.sqrt(np.where(ok, b, 1.0)), 0.0)
+        centre = float(np.median(s[ok])) if ok.any() else 0.0
+        spread = (float(np.quantile(s[ok], 0.9)) - centre) / 1.2816 if ok.any() else 1.0
+        T = (s - centre) / spread if spread > 0 else np.zeros(n)
+        # a void of amplitude x adds x sqrt(b) to the raw statistic at its start
+        reach = centre + SIGNED_THRESHOLD * spread
+        limit = reach / float(np.sqrt(np.median(b[ok]))) if ok.any() else np.inf
+        out[kind] = Waveform(np.where(ok, T, 0.0), np.where(ok, a / np.where(ok, b, np.inf), 0.0),
+                             s, limit)
+    return out
+
+
 def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD,
-          max_n: int | None = None, gap_mm: float = COMB_GAP_MM,
-          core_m: tuple[float, float] = CORE_M, reach_m: float = REACH_M,
-          strongest_left: dict | None = None) -> list[Located]:
-    """Located voids, strongest first, by explaining away: scan (:func:`scan`), take the
-    best kind's highest statistic if above ``threshold``, remove that void's error from the
+          max_n: int | None = None, signed_threshold: float = SIGNED_THRESHOLD,
+          gap_mm: float = COMB_GAP_MM, core_m: tuple[float, float] = CORE_M,
+          reach_m: float = REACH_M, strongest_left: dict | None = None) -> list[Located]:
+    """Located voids, strongest first, by explaining away: scan (:func:`scan` and
+    :func:`signed_scan`), take the start whose energy statistic passes ``threshold`` or whose
+    waveform statistic passes ``signed_threshold`` by the widest margin, place the void where
+    the waveform fits best within ``REFINE_M`` of it, remove that void's error from the
     residual (its bins from ``core_m[0]`` before its start to ``core_m[1]`` after its end,
     where a void's load error lives), scan again, with no start within ``reach_m`` of a
     located one (closer voids are reported as one); at most ``max_n``. Removing the error,
     not just the neighbouring peaks, is what keeps a strong void's side lobes (the kernel
     still overlapping its error a template's reach away) from reading as voids of their own,
     while a second void nearby still stands. ``strongest_left``, when given, receives the
-    best start not located (``z``, ``milepost``): how far the next candidate fell short."""
+    best start not located (``z``, ``z_signed``, ``milepost``): how far the next candidate
+    fell short."""
     g = Grid(grid.s0_m, grid.channels, grid.rails, grid.units, grid.Z.copy(), grid.W.copy(),
              grid.bin_of_row, grid.channel_of_row)
     out: list[Located] = []
+    before, after = REFINE_M
     while max_n is None or len(out) < max_n:
-        scanned = scan(g, temps, use)
-        kinds = list(scanned)
+        energy, signed = scan(g, temps, use), signed_scan(g, temps, use)
+        kinds = list(energy)
         if not kinds:
             break
-        T = np.stack([scanned[k][0] for k in kinds])
-        A = np.stack([scanned[k][1] for k in kinds])
-        best = np.argmax(T, axis=0)
-        top = T[best, np.arange(T.shape[1])]
+        TE = np.stack([energy[k][0] for k in kinds])
+        TS = np.stack([signed[k].T for k in kinds])
+        # a start is a void when either statistic passes its own threshold
+        score = np.maximum(TE / threshold, TS / signed_threshold)
+        top = score.max(axis=0)
         for v in out:  # one void per template reach: closer ones are reported as one
             j = int(round(v.milepost_start * M_PER_MI - g.s0_m))
             top[max(0, j - int(reach_m)):j + int(np.ceil(v.length_m + core_m[1])) + 1] = -np.inf
         i = int(np.argmax(top))
-        if not top[i] >= threshold:
+        if not top[i] >= 1.0:
             if strongest_left is not None and np.isfinite(top[i]):
-                strongest_left.update(z=float(top[i]), milepost=(g.s0_m + i) / M_PER_MI)
+                strongest_left.update(z=float(TE[:, i].max()), z_signed=float(TS[:, i].max()),
+                                      milepost=(g.s0_m + i) / M_PER_MI)
             break
-        rail, L = kinds[best[i]]
-        s = g.s0_m + i
-        out.append(Located(s / M_PER_MI, (s + L) / M_PER_MI, rail, float(L), float(top[i]),
-                           float(np.clip(A[best[i], i] * gap_mm, 0.0, 10.0))))
-        lo, hi = max(0, i - int(core_m[0])), min(g.Z.shape[1], i + int(np.ceil(L + core_m[1])))
+        # where the waveform fits best near the detection: the void's start and kind (the
+        # energy's peak lags it by up to a template's smoothing and the car's response).
+        # Kinds are compared by the likelihood ratio itself (a / sqrt(b)), not by their
+        # line-normalised statistics, whose spreads differ from kind to kind
+        lo, hi = max(0, i - before), min(TS.shape[1], i + after + 1)
+        raw = np.stack([signed[k].raw[lo:hi] for k in kinds])
+        k, j = np.unravel_index(int(np.argmax(raw)), raw.shape)
+        j += lo
+        if not TS[k, j] > 0:  # the waveform does not fit: the energy's own kind and start
+            k, j = int(np.argmax(TE[:, i])), i
+        rail, L = kinds[k]
+        amp = signed[kinds[k]].amp[j] if TS[k, j] > 0 else energy[kinds[k]][1][j]
+        s = g.s0_m + j
+        out.append(Located(s / M_PER_MI, (s + L) / M_PER_MI, rail, float(L),
+                           float(TE[:, i].max()), float(np.clip(amp * gap_mm, 0.0, 10.0)),
+                           float(TS[k, j]), (g.s0_m + i) / M_PER_MI))
+        lo, hi = max(0, j - int(core_m[0])), min(g.Z.shape[1], j + int(np.ceil(L + core_m[1])))
         g.Z[:, lo:hi] = 0.0
         g.W[:, lo:hi] = 0.0
     return sorted(out, key=lambda v: v.milepost_start)
+
+
+def near_max(T: np.ndarray, grid: Grid, milepost: float, match_m: float = MATCH_M) -> float:
+    """The largest of the per-bin statistic ``T`` within ``match_m`` of ``milepost`` (mi)."""
+    j = int(round(milepost * M_PER_MI - grid.s0_m))
+    lo, hi = max(0, j - int(match_m)), min(T.size, j + int(match_m) + 1)
+    return float(T[lo:hi].max()) if lo < hi else -np.inf
 
 
 @dataclass
@@ -285,6 +367,8 @@ class Location:
     near: np.ndarray
     groups: list[str]
     strongest_left: dict = field(default_factory=dict)  # the best start not located
+    # per void length (m, on both rails): the smallest gap (mm) this survey could locate
+    smallest_gap_mm: dict[float, float] = field(default_factory=dict)
 
 
 def row_groups(res: pl.DataFrame) -> np.ndarray:
@@ -304,21 +388,23 @@ def locate(res: pl.DataFrame, z: np.ndarray, delta: np.ndarray, teeth: list[Toot
     chan_group = np.array([f"{src}:{rail}" for (src, _), rail in zip(grid.channels,
                                                                       grid.rails, strict=True)])
     left: dict = {}
-    full = peaks(grid, temps, np.ones(len(grid.channels), bool), threshold, max_n=max_n,
-                 strongest_left=left)
+    every = np.ones(len(grid.channels), bool)
+    full = peaks(grid, temps, every, threshold, max_n=max_n, strongest_left=left)
+    smallest = {L: float(COMB_GAP_MM * w.limit)
+                for (rail, L), w in signed_scan(grid, temps, every).items() if rail == "both"}
     groups = sorted(set(chan_group))
     found_without: list[list[str]] = [[] for _ in full]
     for g in groups:
         use = chan_group != g
         if not use.any() or not full:
             continue
-        # without g's channels, does the statistic still stand where the void was located?
-        # A local test (LOCAL_THRESHOLD): the search over the whole line is done already
-        T = np.max(np.stack([t for t, _ in scan(grid, temps, use).values()]), axis=0)
+        # without g's channels, does either statistic still stand where the void was
+        # found? A local test (LOCAL_THRESHOLD): the search over the whole line is done
+        TE = np.max(np.stack([t for t, _ in scan(grid, temps, use).values()]), axis=0)
+        TS = np.max(np.stack([w.T for w in signed_scan(grid, temps, use).values()]), axis=0)
         for k, v in enumerate(full):
-            j = int(round(v.milepost_start * M_PER_MI - grid.s0_m))
-            lo, hi = max(0, j - int(MATCH_M)), min(T.size, j + int(MATCH_M) + 1)
-            if lo < hi and float(T[lo:hi].max()) >= local_threshold:
+            if (near_max(TE, grid, v.detected_mp or v.milepost_start) >= local_threshold
+                    or near_max(TS, grid, v.milepost_start) >= local_threshold):
                 found_without[k].append(g)
     keep = [k for k, f in enumerate(found_without) if f]
     voids = [full[k] for k in keep]
@@ -330,7 +416,7 @@ def locate(res: pl.DataFrame, z: np.ndarray, delta: np.ndarray, teeth: list[Toot
     for v, f in zip(voids, found_without, strict=True):
         inside = (mp >= v.milepost_start - reach) & (mp <= v.milepost_end + reach)
         near |= inside & np.isin(rg, f)
-    return Location(voids, found_without, near, groups, left)
+    return Location(voids, found_without, near, groups, left, smallest)
 
 
 def confirm_by_waveform(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v: np.ndarray,
@@ -359,7 +445,7 @@ def confirm_by_waveform(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v:
             keep_v.append(vd_)
             keep_f.append(ok)
             near |= inside & np.isin(rg, ok)
-    return Location(keep_v, keep_f, near, loc.groups, loc.strongest_left)
+    return Location(keep_v, keep_f, near, loc.groups, loc.strongest_left, loc.smallest_gap_mm)
 
 
 def interval_evidence(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v: np.ndarray,
