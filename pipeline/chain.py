@@ -1655,13 +1655,14 @@ def _inside(milepost: np.ndarray, intervals: list[tuple[float, float]]) -> np.nd
 
 
 def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, base,
-                   evaluate, hints: list[tuple[float, float]]):
+                   evaluate, hints: list[tuple[float, float]], ke10: pl.DataFrame | None = None):
     """Where the void candidate is tried at this step (``pipeline.lab.voids``): one comb
     model run on top of ``current`` gives every channel's response to a void; the energy
     filter locates voids in the current residual ``z``; each compared run and rail is judged
     near the voids located without it (and near survey.toml's intervals, a hint given before
     any data). Returns ``(candidate, near rows, placebo copies, record)`` or the reason
-    nothing is tried."""
+    nothing is tried. ``ke10``: the model run's 10 m stiffness, for each located void's
+    nearest stiffness step (its evidence)."""
     import dataclasses
 
     from pipeline.lab import diagnose as dg
@@ -1681,8 +1682,10 @@ def _localise_void(cand, z: np.ndarray, current: list[str], res: pl.DataFrame, b
         loc = vd.confirm_by_waveform(res, z, column, base.v, loc, VOID_REACH_M)
     found = [{"milepost_start": v.milepost_start, "milepost_end": v.milepost_end,
               "length_m": v.length_m, "rail": v.rail, "z": v.z, "z_waveform": v.z_signed,
-              "g_mm_scan": v.g_mm,
-              "found_without": f} for v, f in zip(loc.voids, loc.found_without, strict=True)]
+              "g_mm_scan": v.g_mm, "found_without": f,
+              "ke_step_ratio": (None if ke10 is None else
+                                vd.stiffness_step_ratio(ke10, v.milepost_start, v.milepost_end))}
+             for v, f in zip(loc.voids, loc.found_without, strict=True)]
     near = loc.near.copy()
     intervals = [(v.milepost_start, v.milepost_end) for v in loc.voids]
     reach = VOID_REACH_M / M_PER_MI
@@ -1824,8 +1827,12 @@ def diagnose_step(survey_dir: str | Path, work_dir: str | Path, options: ChainOp
     def evaluate(specs: tuple[str, ...]) -> np.ndarray:
         return _diag_on_rows(res, diagnose_evaluate(survey_dir, work, options, specs))
 
+    ke_path = work / "derived" / "stiffness_10m.parquet"
+    ke10 = (pl.read_parquet(ke_path, columns=["milepost", "rail", "KE_kN_per_mm"])
+            if ke_path.exists() else None)
+
     def localise(cand, z, current):
-        return _localise_void(cand, z, current, res, base, evaluate, hints)
+        return _localise_void(cand, z, current, res, base, evaluate, hints, ke10)
 
     lab = ForwardStepwise(threshold_pct, alpha, n_boot, max_steps, seed, workers)
     out = lab.run(base, evaluate, tried, have, list(options.effects), localise, say)

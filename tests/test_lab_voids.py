@@ -233,3 +233,33 @@ def test_a_located_void_row_says_where_and_with_what_evidence():
         "located: 205.65087-205.65336 (4 m both, g 1.44 mm, RMS 1.90 -> 1.03); "
         "206.10000-206.10200 (survey.toml hint)")
     assert located_text({"intervals": []}) == ""
+
+
+def test_a_void_at_a_stiffness_step_is_reported_as_such():
+    """A located void within 20 m of a 3x stiffness step (a bridge's end) carries the step's
+    ratio, its note says so, and a missing void whose every interval is at a step is
+    flagged in the conclusion (the model's own error at a step looks like a void); on
+    uniform track, or 30 m past the step, the ratio is 1 and nothing is said."""
+    from pipeline.lab.stepwise import lab_conclusion, located_text
+
+    s = np.arange(5.0, 2000.0, 10.0)
+    ke10 = pl.DataFrame({"milepost": np.concatenate([MP0 + s / M_PER_MI] * 2),
+                         "rail": ["L"] * s.size + ["R"] * s.size,
+                         "KE_kN_per_mm": np.concatenate([np.where(s < 1000.0, 50.0, 150.0),
+                                                         np.full(s.size, 60.0)])})
+
+    def at(s0: float) -> float:
+        return vd.stiffness_step_ratio(ke10, MP0 + s0 / M_PER_MI, MP0 + (s0 + 4) / M_PER_MI)
+
+    assert at(990.0) == pytest.approx(3.0)
+    assert at(500.0) == pytest.approx(1.0)
+    assert at(1030.0) == pytest.approx(1.0)
+    step = {"milepost_start": 100.6, "milepost_end": 100.6025, "length_m": 4.0, "rail": "both",
+            "ke_step_ratio": at(990.0)}
+    plain = {**step, "milepost_start": 100.3, "ke_step_ratio": at(500.0)}
+    assert "at a stiffness step: KE x3.0" in located_text({"intervals": [step]})
+    assert "stiffness step" not in located_text({"intervals": [plain]})
+    flagged = lab_conclusion(["void:g_mm=1"], [], {"void": {"intervals": [step]}})
+    assert flagged.startswith("missing: void; every void interval lies at a stiffness step")
+    assert "stiffness step" not in lab_conclusion(["void:g_mm=1"], [],
+                                                  {"void": {"intervals": [step, plain]}})

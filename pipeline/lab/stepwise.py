@@ -20,6 +20,7 @@ from pipeline.lab import diagnose as dg
 from pipeline.lab.candidates import excluded_by
 from pipeline.lab.fit import REFINE, Tried, confirm_candidate, try_candidate
 from pipeline.lab.judge import diagnosis_row, judge_step, source_groups, unavailable_row
+from pipeline.lab.voids import STEP_RATIO
 
 VERDICT_ORDER = {"missing": 0, "not_identifiable": 1, "not_supported": 2, "not_tried": 3}
 
@@ -254,7 +255,11 @@ def located_text(record: dict) -> str:
         g = f", g {v['g_mm']:.2f} mm" if v.get("g_mm") is not None else ""
         rms = (f", RMS {v['rms_before_noise_units']:.2f} -> {v['rms_after_noise_units']:.2f}"
                if v.get("rms_before_noise_units") is not None else "")
-        parts.append(f"{v['milepost_start']:.5f}-{v['milepost_end']:.5f} ({where}{g}{rms})")
+        step = (f", at a stiffness step: KE x{v['ke_step_ratio']:.1f} within 20 m, a void or "
+                "the model's error at the step" if (v.get("ke_step_ratio") or 1.0) >= STEP_RATIO
+                else "")
+        parts.append(f"{v['milepost_start']:.5f}-{v['milepost_end']:.5f} "
+                     f"({where}{g}{rms}{step})")
     limit = record.get("smallest_gap_mm", {}).get("4 m")
     under = (f" (a 4 m void under about {limit:.1f} mm of gap is not locatable on this survey)"
              if parts and limit is not None else "")
@@ -272,6 +277,13 @@ def lab_conclusion(added: list[str], unexplained: list[dict],
 
     names = [a.split(":")[0] for a in added]
     parts = [("missing: " + ", ".join(names))] if names else []
+    for effect, rec in (located or {}).items():
+        found = [v for v in rec.get("intervals", []) if not v.get("hint")]
+        if effect in names and found and all((v.get("ke_step_ratio") or 1.0) >= STEP_RATIO
+                                              for v in found):
+            parts.append(f"every {effect} interval lies at a stiffness step (a bridge, switch "
+                         "or crossing), where the model's own error looks alike: check them on "
+                         "site, or with a run at another speed")
     if unexplained:
         rest = sentence(unexplained[0])
         if len(unexplained) > 1:

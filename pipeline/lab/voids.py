@@ -54,6 +54,9 @@ LOCAL_THRESHOLD = 3.5  # the leave-one-out confirmation: the statistic at a void
 CORE_M = (6.0, 40.0)  # a void's load error (95 % of a template's energy): from this before
 # its start to this after its end (the car's body and truck modes carry it a car length on)
 ENVELOPE_M = 3.0  # a template's energy is smoothed over this: where, not the exact waveform
+STEP_RATIO = 2.0  # a located void this close to a stiffness step of this ratio or more (a
+STEP_REACH_M = 20.0  # bridge, a switch, a crossing) is at a step: the model's own error there
+# (the KE profile's smoothing, docs/physics.md) looks like a void to every run
 
 
 @dataclass(frozen=True)
@@ -468,3 +471,19 @@ def interval_evidence(res: pl.DataFrame, z: np.ndarray, column: np.ndarray, v: n
                     "rms_before_noise_units": float(np.sqrt(np.sum(v[m] * z[m] ** 2) / wsum)),
                     "rms_after_noise_units": float(np.sqrt(np.sum(v[m] * after ** 2) / wsum))})
     return out
+
+
+def stiffness_step_ratio(ke10: pl.DataFrame, milepost_start: float, milepost_end: float,
+                         reach_m: float = STEP_REACH_M) -> float:
+    """The largest ratio of the 10 m KE bins (``stiffness_10m``: ``milepost``, ``rail``,
+    ``KE_kN_per_mm``) within ``reach_m`` of ``[milepost_start, milepost_end]`` (mi), over the
+    rails: 1 on uniform track, 2-3 at a bridge's or a switch's end (dimensionless)."""
+    reach = reach_m / M_PER_MI
+    near = ke10.filter(pl.col("milepost").is_between(milepost_start - reach,
+                                                     milepost_end + reach)
+                       & (pl.col("KE_kN_per_mm") > 0))
+    if near.is_empty():
+        return 1.0
+    r = near.group_by("rail").agg(ratio=pl.col("KE_kN_per_mm").max()
+                                  / pl.col("KE_kN_per_mm").min())
+    return float(r["ratio"].max())
