@@ -144,9 +144,30 @@ def test_geometry_offset_recovers_a_synthetic_shift_and_sign():
 # ---------------------------------------------------------------- streamed offset (flat memory)
 
 
+def _direct_xcorr_peak(a, b, max_lag):
+    """Independent of align: the lag (samples) maximising |corr(a, b[k : k + N])| - max_lag,
+    both centred on their own means, by numpy's direct (not FFT) correlation; the peak refined
+    by the parabola through it and its two neighbours."""
+    a = np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0)
+    b = np.nan_to_num(b, nan=0.0, posinf=0.0, neginf=0.0)
+    a, b = a - a.mean(), b - b.mean()
+    raw = np.correlate(b, a, mode="valid")  # sum_i a[i] b[i + k], k = 0 .. 2 max_lag
+    eb = np.convolve(b * b, np.ones(len(a)), mode="valid")
+    cc = np.where(eb > 0, raw / np.sqrt(np.dot(a, a) * np.where(eb > 0, eb, 1.0)), 0.0)
+    i = int(np.argmax(np.abs(cc)))
+    sign = 1 if cc[i] >= 0 else -1
+    frac = 0.0
+    if 0 < i < len(cc) - 1:
+        y0, y1, y2 = sign * cc[i - 1 : i + 2]
+        if y0 - 2 * y1 + y2 < 0:
+            frac = 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2)
+    return float(i - max_lag + frac), float(abs(cc[i])), sign
+
+
 def _whole_array_offset(s_body, kappa, geo_s, geo_k, *, truck_centres_m, window_m,
                         max_offset_m=200.0, grid_m=0.25):
-    """The previous implementation: whole-run grids, one FFT over the whole run."""
+    """The previous implementation: whole-run grids, one correlation over the whole run (here
+    computed directly by ``_direct_xcorr_peak``, not by the code under test)."""
     lo = max(np.nanmin(s_body), np.nanmin(geo_s) - max_offset_m)
     hi = min(np.nanmax(s_body), np.nanmax(geo_s) + max_offset_m)
     grid = np.arange(lo, hi, grid_m)
@@ -156,13 +177,13 @@ def _whole_array_offset(s_body, kappa, geo_s, geo_k, *, truck_centres_m, window_
                           np.arange(lo - max_offset_m, hi + max_offset_m, grid_m))
     geo = align._boxcar(np.nan_to_num(geo), int(round(truck_centres_m / grid_m)) | 1)
     pad = int(round(max_offset_m / grid_m))
-    lag, corr, sign = align._xcorr_peak(car, geo[: len(car) + 2 * pad], pad)
+    lag, corr, sign = _direct_xcorr_peak(car, geo[: len(car) + 2 * pad], pad)
     offsets, n_win = [], int(window_m / grid_m)
     for start in range(0, len(car) - n_win + 1, n_win):
         c = car[start : start + n_win]
         if np.nanstd(c) == 0 or np.sum(np.abs(np.nan_to_num(c)) > 1e-4) < n_win // 20:
             continue
-        lag_w, corr_w, _ = align._xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
+        lag_w, corr_w, _ = _direct_xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
         if corr_w > 0.8:
             offsets.append(lag_w * grid_m)
     return lag * grid_m, corr, sign, float(np.std(offsets)) if len(offsets) > 1 else None
@@ -213,9 +234,10 @@ def test_streamed_offset_matches_the_whole_run_correlation(monkeypatch):
     assert got.offset_m == pytest.approx(want[0], abs=1e-9)
     assert got.offset_m == pytest.approx(-37.3, abs=0.25)
     assert got.corr == pytest.approx(want[1], abs=1e-12) and got.sign == want[2]
-    assert got.sd_m == want[3] and got.n_windows >= 10
+    assert got.sd_m == pytest.approx(want[3], rel=1e-9) and got.n_windows >= 10
     whole = geometry_offset(body, car_k, geo_s, geo_k, truck_centres_m=12.2, window_m=1000.0)
-    assert whole.offset_m == pytest.approx(want[0], abs=1e-9) and whole.sd_m == want[3]
+    assert whole.offset_m == pytest.approx(want[0], abs=1e-9)
+    assert whole.sd_m == pytest.approx(want[3], rel=1e-9)
 
 
 def test_grid_and_resampling_pieces_equal_whole_arrays_exactly():

@@ -43,10 +43,16 @@ def test_run_publishes_the_example(published, example_dir, capsys):
     assert "HO-A6687EE305,L," in out
 
 
-def test_rows_in_equal_rows_published_plus_rejected(published):
+def test_rows_in_equal_rows_published_plus_rejected(published, example_dir):
     (n_in, n_rej) = _sql(published, "select n_rows_in, n_rejected from surveys")[0]
     assert n_rej == _sql(published, "select count(*) from rejected")[0][0]
-    assert n_in > 0
+    # the identity, for the deflection log (rows counted from the file, not by the pipeline):
+    # every data row is published once per rail or rejected
+    n_file = sum(1 for _ in open(example_dir / "deflection.csv")) - 1
+    per_rail = _sql(published, "select rail, count(*) from stiffness group by 1 order by 1")
+    (rej_defl,) = _sql(published, "select count(*) from rejected where file = 'deflection.csv'")
+    assert per_rail == [("L", n_file - rej_defl[0]), ("R", n_file - rej_defl[0])]
+    assert n_in >= n_file  # all files' rows (tags, geometry, passes, validation too)
 
 
 def test_rerun_of_unchanged_survey_is_skipped_and_rewrites_nothing(published, example_dir,

@@ -53,7 +53,9 @@ def test_a_rail_dip_reaches_each_axle_offset_over_speed_later():
     v = 20.0
     out = simulate(P, track, v, 20.0, 90.0, chunk_m=np.inf, output_dx_m=0.01)
     t_min = out["t_s"][np.argmin(out["Q_N"], axis=1)]  # (8,)
-    np.testing.assert_allclose(t_min - t_min[0], wheel_offsets_m(P) / v, atol=2e-3)
+    a, two_lc = P.axle_spacing_m, 2 * P.l_c  # from the geometry, not from wheel_offsets_m
+    offsets_m = np.repeat([0.0, a, two_lc, two_lc + a], 2)
+    np.testing.assert_allclose(t_min - t_min[0], offsets_m / v, atol=2e-3)
 
 
 def _modes() -> tuple[np.ndarray, np.ndarray]:

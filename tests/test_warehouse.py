@@ -6,6 +6,7 @@ import datetime as dt
 import subprocess
 import sys
 import threading
+import time
 
 import duckdb
 import polars as pl
@@ -103,26 +104,33 @@ def test_concurrent_readers_never_see_half_a_publication(tmp_path):
     wh = tmp_path / "w"
     _publish(wh, tmp_path, "S1", 100, 0.0, key="k0")
     seen, errors, stop = [], [], threading.Event()
+    reads, publishes = [], []  # (start, end) perf_counter intervals
 
     def reader():
         while not stop.is_set():
             try:
+                t0 = time.perf_counter()
                 con = connect_readonly(wh)
                 # rows and model runs must come from the same generation
                 seen.append(con.sql("select count(*), min(u_MPa), max(u_MPa) from stiffness")
                             .fetchall()[0])
                 con.close()
+                reads.append((t0, time.perf_counter()))
             except duckdb.IOException as exc:  # pragma: no cover - would be a failure
                 errors.append(exc)
 
     t = threading.Thread(target=reader)
     t.start()
     for gen in range(1, 15):
+        t0 = time.perf_counter()
         _publish(wh, tmp_path, "S1", 100 + gen, float(gen), key=f"k{gen}")
+        publishes.append((t0, time.perf_counter()))
     stop.set()
     t.join()
     assert not errors
-    assert seen
+    # the test means something only if reads ran *during* publications: count them
+    overlapped = [sum(1 for r0, r1 in reads if r0 < p1 and r1 > p0) for p0, p1 in publishes]
+    assert sum(n > 0 for n in overlapped) >= 7, overlapped  # at least half the publications
     for n, lo, hi in seen:
         assert lo == hi and n == 100 + int(lo)
 
