@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint bench clean samples browser
+.PHONY: demo test lint bench clean samples browser mutation
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,3 +44,9 @@ samples: $(STAMP)  ## regenerate data_samples/ with trackstiff synth
 
 clean:
 	rm -rf warehouse .pytest_cache .ruff_cache
+
+# Mutation score of the core (docs/testing.md): slow (hours on 2 cores), so not in `make test`
+# nor .ci/run. Config: [tool.mutmut] in pyproject.toml; results in ./mutants (git-ignored).
+mutation: $(STAMP)
+	nice -n 10 $(VENV)/bin/mutmut run --max-children 1
+	$(VENV)/bin/mutmut results

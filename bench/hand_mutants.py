@@ -1,0 +1,41 @@
+"""Issue 14's hand-made mutants: apply each by hand, run the test that must kill it, revert.
+
+Run from the repository root: .venv/bin/python bench/hand_mutants.py [name-part ...]
+"""
+# ruff: noqa: E501  (the table holds literal source lines, kept whole to match exactly)
+import os
+import pathlib
+import subprocess
+import sys
+
+MUTANTS = [
+ ("p_weights clamp", "pipeline/stiffness/invert.py", "        t = f - c\n        return c, 1.0 - t", "        t = min(max(f - c, 0.0), 1.0)\n        return c, 1.0 - t", "tests/test_stiffness_contracts.py"),
+ ("_peak no parabola", "pipeline/align.py", "if 0 < i < len(cc) - 1:  # parabolic", "if False:  # parabolic", "tests/test_align_contracts.py"),
+ ("fit_tags slip tol dropped", "pipeline/align.py", "tol = max_scale_error + tolerance_m / np.abs(d_s)", "tol = max_scale_error + 0.0 * d_s", "tests/test_align_contracts.py"),
+ ("s_of_odometer hi uses scale[0]", "pipeline/align.py", "(odo[hi] - self.odometer_m[-1]) / scale[-1]", "(odo[hi] - self.odometer_m[-1]) / scale[0]", "tests/test_align_contracts.py"),
+ ("s_of_odometer lo uses scale[-1]", "pipeline/align.py", "(odo[lo] - self.odometer_m[0]) / scale[0]", "(odo[lo] - self.odometer_m[0]) / scale[-1]", "tests/test_align_contracts.py"),
+ ("transitions keep below_range rows", "pipeline/anomalies.py", 'TRANSITION_QUALITY = ("ok", "outside_tags")', 'TRANSITION_QUALITY = ("ok", "outside_tags", "below_range")', "tests/test_transition_contracts.py"),
+ ("transitions no quality filter", "pipeline/anomalies.py", 'keep = pl.col("quality").is_in(TRANSITION_QUALITY) if', 'keep = pl.lit(True) if', "tests/test_transition_contracts.py"),
+ ("ratio_min 1.5 -> 1.3", "pipeline/thresholds.toml", "ratio_min = { value = 1.5,", "ratio_min = { value = 1.3,", "tests/test_transition_contracts.py"),
+ ("ratio_min 1.5 -> 1.9", "pipeline/thresholds.toml", "ratio_min = { value = 1.5,", "ratio_min = { value = 1.9,", "tests/test_transition_contracts.py"),
+ ("holm no clip", "pipeline/lab/diagnose.py", "np.minimum(1.0, (m - np.arange(m)) * p[order])", "((m - np.arange(m)) * p[order])", "tests/test_lab_inference.py"),
+ ("bootstrap after unpaired", "pipeline/lab/diagnose.py", "sse_after[..., idx].sum(axis=-1)", "sse_after[..., rng.integers(0, k, size=(n_boot, k))].sum(axis=-1)", "tests/test_lab_inference.py"),
+ ("bootstrap never last block", "pipeline/lab/diagnose.py", "idx = rng.integers(0, k, size=(n_boot, k))", "idx = rng.integers(0, max(k - 1, 1), size=(n_boot, k))", "tests/test_lab_inference.py"),
+ ("truck 2 6.1 m wrong", "pipeline/vehicle/model.py", "np.array([0.0, a, 2 * lc, 2 * lc + a])", "np.array([0.0, a, lc, lc + a])", "tests/test_vehicle_closed_form.py"),
+]
+sel = sys.argv[1:]
+for name, path, old, new, test in MUTANTS:
+    if sel and not any(s in name for s in sel):
+        continue
+    p = pathlib.Path(path)
+    orig = p.read_text()
+    assert orig.count(old) == 1, (name, orig.count(old))
+    try:
+        p.write_text(orig.replace(old, new))
+        r = subprocess.run([".venv/bin/python", "-m", "pytest", "-q", "-p", "no:cacheprovider", "-x", test],
+                           capture_output=True, text=True, env={**os.environ, "TRACKSTIFF_CACHE": "/tmp/trackstiff-mutant-cache"})
+        last = [ln for ln in r.stdout.splitlines() if "passed" in ln or "failed" in ln][-1:]
+        failed = [ln.split(" - ")[0] for ln in r.stdout.splitlines() if ln.startswith("FAILED")]
+        print(f"{'KILLED' if r.returncode else 'SURVIVED'}  {name}: {last} {failed}", flush=True)
+    finally:
+        p.write_text(orig)
