@@ -80,8 +80,9 @@ def residual(rng, s_m, voids, amp=1.0, phi=0.0):
 
 def test_templates_recover_the_comb_response(comb_setup):
     """Averaged over the teeth of a kind, the template is the response itself, aligned so
-    that offset 0 is the start: to 1e-6 noise units (what the neighbouring teeth's ripples
-    still add across the 120 m between teeth: a few 1e-7 here)."""
+    that offset 0 is the start: to 1e-4 noise units (what the neighbouring teeth's ripples
+    still add: a template reaches 50 m before its start, 62 m or more after the previous
+    tooth's end, where that tooth's ripple, 3 exp(-d / 6 m), is under 1e-4)."""
     s_m, teeth, res0, d = comb_setup
     grid = vd.binned(res0, np.zeros(res0.height))
     temps = vd.templates(grid, d, teeth)
@@ -89,7 +90,7 @@ def test_templates_recover_the_comb_response(comb_setup):
     off = np.arange(temps[("L", 4.0)].shape[1]) - vd.REACH_M
     for c, (_src, ch, _, rail) in enumerate(CHANNELS):
         want = response(ch, rail, "L", off, 4.0)
-        np.testing.assert_allclose(temps[("L", 4.0)][c], want, atol=1e-6)
+        np.testing.assert_allclose(temps[("L", 4.0)][c], want, atol=1e-4)
 
 
 def test_voids_are_located_at_their_start_without_side_lobes(comb_setup):

@@ -43,7 +43,9 @@ COMB_SPACING_M = 120.0  # teeth far enough apart that a car's response to one ha
 COMB_LENGTHS_M = (2.0, 4.0, 6.0, 8.0)  # the hanging-tie stretches looked for (3-13 ties)
 COMB_GAP_MM = 1.5  # the teeth's gap: a mid-range void, well inside the linear response
 COMB_EDGE_M = 40.0  # no tooth this close to the compared span's ends
-REACH_M = 25.0  # a template spans this before the tooth's start and after its end
+REACH_M = 50.0  # a template spans this before the tooth's start and after its end: a car's
+# response to a void carries 20-30 % of its energy beyond 25 m (measured), before the void
+# on a run that travels down the mileposts
 THRESHOLD = 10.0  # a located void: the normalised energy statistic at its peak (docs/lab.md)
 SIGNED_THRESHOLD = 9.0  # or the normalised waveform statistic (clean surveys' maxima: <= 8.2)
 REFINE_M = (15, 10)  # a void's start is looked for this far before / after the energy's peak
@@ -51,8 +53,10 @@ MAX_PER_KM = 4.0  # at most this many located voids per km (the strongest)
 MATCH_M = 3.0  # a leave-one-out location within this of a full one is the same void
 LOCAL_THRESHOLD = 3.5  # the leave-one-out confirmation: the statistic at a void already
 # located, not the line's maximum: about 60 starts and kinds tried, not the line's ~36,000
-CORE_M = (6.0, 40.0)  # a void's load error (95 % of a template's energy): from this before
-# its start to this after its end (the car's body and truck modes carry it a car length on)
+CORE_M = (6.0, 40.0)  # a located void's error is explained away at least from this before its
+# start to this after its end, and out to where the templates hold EXPLAINED_SHARE of their
+EXPLAINED_SHARE = 0.99  # energy (a strong void's last few per cent read as voids of their own)
+BLOCK_BEFORE_M = 25.0  # no start this far before a located void's error: the same void
 ENVELOPE_M = 3.0  # a template's energy is smoothed over this: where, not the exact waveform
 STEP_RATIO = 2.0  # a located void this close to a stiffness step of this ratio or more (a
 STEP_REACH_M = 20.0  # bridge, a switch, a crossing) is at a step: the model's own error there
@@ -290,26 +294,45 @@ def signed_scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.
     return out
 
 
+def error_extent(template: np.ndarray, reach_m: float = REACH_M,
+                 share: float = EXPLAINED_SHARE) -> tuple[int, int]:
+    """Where a void's error lies: the offsets (bins of 1 m from the void's start, first and
+    last) of the narrowest central window holding ``share`` of the template's energy
+    (``template``: (C, J) from ``reach_m`` before the start, :func:`templates`)."""
+    e = np.cumsum((template ** 2).sum(axis=0))
+    if e[-1] <= 0:
+        return 0, template.shape[1] - 1 - 2 * int(reach_m)
+    tail = (1.0 - share) / 2.0 * e[-1]
+    first = int(np.searchsorted(e, tail))
+    last = int(np.searchsorted(e, e[-1] - tail))
+    return first - int(reach_m), last - int(reach_m)
+
+
 def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD,
           max_n: int | None = None, signed_threshold: float = SIGNED_THRESHOLD,
-          gap_mm: float = COMB_GAP_MM, core_m: tuple[float, float] = CORE_M,
-          reach_m: float = REACH_M, strongest_left: dict | None = None) -> list[Located]:
+          gap_mm: float = COMB_GAP_MM, reach_m: float = REACH_M,
+          strongest_left: dict | None = None) -> list[Located]:
     """Located voids, strongest first, by explaining away: scan (:func:`scan` and
     :func:`signed_scan`), take the start whose energy statistic passes ``threshold`` or whose
     waveform statistic passes ``signed_threshold`` by the widest margin, place the void where
     the waveform fits best within ``REFINE_M`` of it, remove that void's error from the
-    residual (its bins from ``core_m[0]`` before its start to ``core_m[1]`` after its end,
-    where a void's load error lives), scan again, with no start within ``reach_m`` of a
-    located one (closer voids are reported as one); at most ``max_n``. Removing the error,
-    not just the neighbouring peaks, is what keeps a strong void's side lobes (the kernel
-    still overlapping its error a template's reach away) from reading as voids of their own,
-    while a second void nearby still stands. ``strongest_left``, when given, receives the
-    best start not located (``z``, ``z_signed``, ``milepost``): how far the next candidate
-    fell short."""
+    residual (from ``CORE_M[0]`` before its start to ``CORE_M[1]`` after its end, or wider
+    where the templates hold 99 % of their energy, :func:`error_extent`: the kind is not
+    trusted there, the error's reach is), scan again, with no start in a located void's error
+    or ``BLOCK_BEFORE_M`` before it (closer voids are reported as one); at most ``max_n``.
+    Removing the error, not just the neighbouring peaks, is what keeps a strong void's side
+    lobes (the kernel still overlapping its error a template's reach away) from reading as
+    voids of their own, while a second void nearby still stands. ``strongest_left``, when
+    given, receives the best start not located (``z``, ``z_signed``, ``milepost``): how far
+    the next candidate fell short."""
     g = Grid(grid.s0_m, grid.channels, grid.rails, grid.units, grid.Z.copy(), grid.W.copy(),
              grid.bin_of_row, grid.channel_of_row)
     out: list[Located] = []
+    explained: list[tuple[int, int]] = []  # the located voids' error, bins
     before, after = REFINE_M
+    extents = [error_extent(t, reach_m) for t in temps.values()]
+    reach_lo = min([-int(CORE_M[0])] + [a for a, _ in extents])
+    reach_hi = max([0] + [b for _, b in extents])
     while max_n is None or len(out) < max_n:
         energy, signed = scan(g, temps, use), signed_scan(g, temps, use)
         kinds = list(energy)
@@ -320,9 +343,8 @@ def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD
         # a start is a void when either statistic passes its own threshold
         score = np.maximum(TE / threshold, TS / signed_threshold)
         top = score.max(axis=0)
-        for v in out:  # one void per template reach: closer ones are reported as one
-            j = int(round(v.milepost_start * M_PER_MI - g.s0_m))
-            top[max(0, j - int(reach_m)):j + int(np.ceil(v.length_m + core_m[1])) + 1] = -np.inf
+        for lo, hi in explained:  # one void per error: closer ones are reported as one
+            top[max(0, lo - int(BLOCK_BEFORE_M)):hi + 1] = -np.inf
         i = int(np.argmax(top))
         if not top[i] >= 1.0:
             if strongest_left is not None and np.isfinite(top[i]):
@@ -345,7 +367,9 @@ def peaks(grid: Grid, temps: dict, use: np.ndarray, threshold: float = THRESHOLD
         out.append(Located(s / M_PER_MI, (s + L) / M_PER_MI, rail, float(L),
                            float(TE[:, i].max()), float(np.clip(amp * gap_mm, 0.0, 10.0)),
                            float(TS[k, j]), (g.s0_m + i) / M_PER_MI))
-        lo, hi = max(0, j - int(core_m[0])), min(g.Z.shape[1], j + int(np.ceil(L + core_m[1])))
+        lo, hi = j + reach_lo, j + max(reach_hi, int(np.ceil(L + CORE_M[1])))
+        explained.append((lo, hi))
+        lo, hi = max(0, lo), min(g.Z.shape[1], hi + 1)
         g.Z[:, lo:hi] = 0.0
         g.W[:, lo:hi] = 0.0
     return sorted(out, key=lambda v: v.milepost_start)
