@@ -39,6 +39,7 @@ from pipeline.synth import fields, synth_survey
 from pipeline.synth import loads as ld
 from pipeline.synth.generate import build_track, plan_validation
 from pipeline.synth.hidden import resolve_params, simulation_laws
+from pipeline.synth.ride_track import FIELDS
 from pipeline.vehicle.integrate import lowpass_25hz, simulate
 from pipeline.vehicle.laws import laws_for_effects
 from pipeline.vehicle.model import (
@@ -128,6 +129,11 @@ class Setup:
     s_first_m: float
 
 
+def as_simulator(t) -> Track:
+    """The synth's ride track (``ride_track.RideTrack``) as the simulator's ``Track``."""
+    return Track(*(getattr(t, f) for f in FIELDS))
+
+
 @pytest.fixture(scope="module")
 def setup(clean) -> Setup:
     tr = clean.truth
@@ -140,7 +146,8 @@ def setup(clean) -> Setup:
     assert abs(s[0] - mv["first_sample_s_m"]) < 1e-9 and abs(s[-1] - mv["last_sample_s_m"]) < 1e-9
     sign = plan.sign
     layout = Layout(mv["milepost0"] * M_PER_MI + plan.s_first_m, sign)
-    return Setup(vt, ld.travel_track(vt, sign, plan.s_first_m), u if sign > 0 else u[:, ::-1],
+    return Setup(as_simulator(vt), as_simulator(ld.travel_track(vt, sign, plan.s_first_m)),
+                 u if sign > 0 else u[:, ::-1],
                  sign * (s - plan.s_first_m), s, (plan.tau_m, plan.v_mps), layout, sign,
                  plan.s_first_m)
 
@@ -300,7 +307,7 @@ def test_load_channels_carry_a_simulation_effect(out):
     t_tau = np.interp(tau, X, t, left=np.nan, right=np.nan)
     v = np.interp(tau, tau[1:-1], 2.0 / (t_tau[2:] - t_tau[:-2]))  # 4 mm/s: the 5-dp clock
     speed = (tau, np.where(np.isfinite(v), v, np.nanmean(v)))
-    trk = ld.travel_track(vt, m["sign"], m["first_sample_s_m"])
+    trk = as_simulator(ld.travel_track(vt, m["sign"], m["first_sample_s_m"]))
     vehicle, laws = simulation_setup(
         open_survey(sv.root), ChainOptions(effects=(f"friction_wedge:mu_w={MU_W},c_s=0",)))
     # unfiltered: the samples (every 0.25 m, 64 Hz at 16 m/s) cannot be low-passed without

@@ -1,9 +1,9 @@
 """``trackstiff synth``'s library: synthetic survey folders (inputs.md) with their truth.
 
 The truth is computed by the direct route only (closed forms, scipy BVP and
-finite-difference solves, the vehicle model integrated by scipy's DOP853); this package never
-imports ``pipeline.stiffness`` (the fitted inversion tables it is used to test),
-``pipeline.vehicle.integrate`` (the fast vehicle integrator), ``pipeline.vehicle.laws`` or
+finite-difference solves, its own car (``car.py``) integrated by scipy's DOP853); this
+package never imports ``pipeline.stiffness`` (the fitted inversion tables it is used to test),
+any of ``pipeline.vehicle`` but its parameters (the simulator: model, integrators, laws) or
 ``pipeline.effects``. See docs/synth.md.
 
 The names below load their modules on first use, so that ``pipeline.synth.hidden`` (what the

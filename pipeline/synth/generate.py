@@ -1,9 +1,9 @@
 """``synth_survey``: a synthetic survey folder (inputs.md) and its truth (docs/synth.md).
 
 The truth is computed the direct way (closed forms, solve_bvp, finite-difference solves, the
-vehicle model integrated by scipy's DOP853 in ``loads.py``); nothing here imports
-``pipeline.stiffness``, ``pipeline.vehicle.integrate`` (the fast vehicle integrator),
-``pipeline.vehicle.laws`` or ``pipeline.effects``. The fine-grid truth is ``track.py``, the
+synth's own car integrated by scipy's DOP853 in ``loads.py``); nothing here imports
+``pipeline.stiffness``, any of ``pipeline.vehicle`` but its parameters (the simulator) or
+``pipeline.effects``. The fine-grid truth is ``track.py``, the
 runs' files ``runs.py``; this module puts a survey and its truth file together.
 """
 

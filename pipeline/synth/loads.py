@@ -1,17 +1,16 @@
-"""Wheel loads for the truth: the vehicle model ridden over the fine-grid truth track, directly.
+"""Wheel loads for the truth: the synth's own car ridden over the fine-grid truth track.
 
-The equations are physics.md section 2 (``pipeline.vehicle.model``) with the simulation side
-of section 3's effects (:class:`RideLaws`: the void and cubic wheel spring laws, stiffness-
-dependent track damping, friction wedges), written here from the spec. The car starts at
-rest in static equilibrium (:func:`static_state`) and is integrated by scipy's DOP853 (the
-stepper of ``solve_ivp(method="DOP853")``, adaptive, tight tolerances). Only the right-hand
-side and the wheel loads are compiled here: :func:`_deriv` and :func:`_loads`, scalar numba
-transcriptions of ``model.rhs`` / ``model.wheel_loads``. ``pipeline.vehicle.integrate`` (the
-fast integrator and its kernels, the code under test), ``pipeline.vehicle.laws`` and
-``pipeline.effects`` are never imported, so no equation is shared with them;
-tests/test_synth.py checks :func:`_deriv` against ``model.rhs``. The cubic law's curve comes
-from direct finite-difference beam solves (``curve.CubicCurve``), not from the pipeline's
-tables.
+The equations are physics.md section 2 with the simulation side of section 3's effects
+(:class:`RideLaws`: the void and cubic wheel spring laws, stiffness-dependent track damping,
+friction wedges), written here from the spec. The car's geometry, springs, matrices and
+static solve are ``car.py``'s, its track input ``ride_track.py``'s: nothing of the simulator
+(``pipeline.vehicle`` beyond its parameters, ``pipeline.effects``) is imported, so no equation
+is shared with it; tests/test_synth_car.py checks the two models against each other. The car
+starts at rest in static equilibrium (:func:`static_state`) and is integrated by scipy's
+DOP853 (the stepper of ``solve_ivp(method="DOP853")``, adaptive, tight tolerances). The
+right-hand side and the wheel loads are compiled: :func:`_deriv` and :func:`_loads`, scalar
+numba code. The cubic law's curve comes from direct finite-difference beam solves
+(``curve.CubicCurve``), not from the pipeline's tables.
 
 **Breakpoints.** The track input is piecewise polynomial on its 0.25 m grid (``KE`` and the
 law fields linear, the level a C1 Catmull-Rom), so every time a wheel crosses a node the
@@ -42,6 +41,8 @@ import numba
 import numpy as np
 from scipy.integrate import DOP853, solve_ivp
 
+from pipeline.synth import car as syncar
+from pipeline.synth.car import N_DOF, WHEEL_NAMES, WHEELS, X_POS, wheel_offsets_m
 from pipeline.synth.curve import (
     CURVE_DA,
     CURVE_DZETA,
@@ -52,27 +53,15 @@ from pipeline.synth.curve import (
     eta_at,
     ln_multiplier,
 )
-from pipeline.synth.deflection import winkler_KE_kN_per_mm
-from pipeline.vehicle.model import (
-    N_DOF,
-    WHEEL_NAMES,
-    X_POS,
-    Z_W0,
-    Model,
-    Track,
-    mass_vector,
-    smooth_stiffness,
-    stiffness_damping,
-    vehicle_vector,
-    wheel_offsets_m,
-)
+from pipeline.synth.ride_track import SMOOTH_M, RideTrack, smooth_KE
+from pipeline.synth.ride_track import fine_track as fine_track  # re-exported: callers' name
+from pipeline.synth.ride_track import travel_track as travel_track
 from pipeline.vehicle.params import G_MPS2, VehicleParams
 
 RTOL = 1e-8  # DOP853 relative tolerance
 ATOL_M = 1e-10  # absolute, displacements (m; rad): 0.03 N under a 300 kN/mm contact
 ATOL_MPS = 1e-8  # absolute, velocities (m/s; rad/s)
 ATOL_X_M = 1e-9  # absolute, axle-1 position (m)
-SMOOTH_M = 1.0  # physics.md: KE(x) filtered over about 1/beta before simulating
 LEAD_M = 60.0  # the car starts this far before a run's first output (at rest, in equilibrium)
 BLOCK = 20000  # outputs converted to loads at a time
 
@@ -160,7 +149,7 @@ def _contact(y, par, tab, vtab, law, fld, ctab, Q):  # pragma: no cover - compil
 def _deriv(y, par, tab, vtab, law, fld, ctab):  # pragma: no cover - compiled
     """d/dt of ``[q (19), q' (19), x]`` (physics.md sections 2-3).
 
-    ``par``: ``model.vehicle_vector`` (SI), the wheel offsets behind axle 1 (m), then the
+    ``par``: :func:`vehicle_vector` (SI), the wheel offsets behind axle 1 (m), then the
     track grid ``x0``, ``1/dx`` and the speed grid ``x0``, ``1/dx``. ``tab`` (6, n): ``KE``
     left, right (N/m, linear), rail level ``r`` left, right (m, down) and their Catmull-Rom
     node slopes (per grid step). ``vtab``: speed (m/s), linear. Ends are held. ``law``,
@@ -248,9 +237,18 @@ def _static_springs(y, par, tab, vtab, law, fld, ctab, S, dS):  # pragma: no cov
         dS[k] = (Qa[k] - Qb[k]) / (2 * h)
 
 
-def _packed(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray]
+def vehicle_vector(params: VehicleParams) -> np.ndarray:
+    """The car's parameters (SI) in the order :func:`_deriv` reads them."""
+    p = params
+    return np.array([p.m_c, p.J_theta, p.J_phi, p.l_c, p.b_s, p.m_f, p.J_f, p.axle_spacing_m,
+                     p.m_w, p.k_s, p.c_s, p.k_p, p.c_p, p.c_t, G_MPS2])
+
+
+def _packed(params: VehicleParams, track: RideTrack, speed: tuple[np.ndarray, np.ndarray]
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(par, tab, vtab)`` of :func:`_deriv` for a car, a track and a speed table."""
+    """``(par, tab, vtab)`` of :func:`_deriv` for a car, a track (any with
+    :class:`RideTrack`'s fields) and a speed table."""
+    track = RideTrack.of(track)
     xs, vs = (np.ascontiguousarray(a, dtype=np.float64) for a in speed)
     step = np.diff(xs)
     if xs.size < 2 or (step <= 0).any() or np.ptp(step) > 1e-9 * step.mean():
@@ -261,12 +259,12 @@ def _packed(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.nda
     return par, tab, vs
 
 
-def deriv(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray],
+def deriv(params: VehicleParams, track: RideTrack, speed: tuple[np.ndarray, np.ndarray],
           laws: RideLaws | None = None) -> Callable[[float, np.ndarray], np.ndarray]:
-    """``f(t, state)`` for scipy: the compiled twin of ``model.rhs`` (``laws``: the force
+    """``f(t, state)`` for scipy: the ride's equations of motion (``laws``: the force
     laws, default the baseline; their fields on ``track``'s grid).
 
-    ``speed`` ``(x_m, v_mps)`` on a uniform grid, linear between (as ``model.Model`` reads it).
+    ``speed`` ``(x_m, v_mps)`` on a uniform grid, linear between.
     """
     laws = BASELINE if laws is None else laws
     par, tab, vs = _packed(laws.vehicle(params), track, speed)
@@ -278,9 +276,9 @@ def deriv(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarr
     return f
 
 
-def wheel_loads_N(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray],
+def wheel_loads_N(params: VehicleParams, track: RideTrack, speed: tuple[np.ndarray, np.ndarray],
                   states: np.ndarray, laws: RideLaws | None = None) -> np.ndarray:
-    """Wheel loads (8, m) in N of a state history (39, m), in ``model.WHEEL_NAMES`` order."""
+    """Wheel loads (8, m) in N of a state history (39, m), in ``car.WHEEL_NAMES`` order."""
     laws = BASELINE if laws is None else laws
     par, tab, vs = _packed(laws.vehicle(params), track, speed)
     law, fld, ctab = laws.packed(params, track.n)
@@ -314,31 +312,6 @@ def travel_time_s(x_m: np.ndarray, speed: tuple[np.ndarray, np.ndarray]) -> np.n
     return cum[i] + inside + before + after
 
 
-def fine_track(s0_m: float, dx_m: float, u_MPa: np.ndarray, profile_mm: np.ndarray,
-               EI_Nm2: float, a_m: float, smooth_m: float = SMOOTH_M) -> Track:
-    """The truth track as the vehicle model's input, on ``s`` (the fine grid ``s0_m + i dx_m``).
-
-    ``KE`` per rail is the two-wheel Winkler stiffness of the local modulus ``u_MPa`` (2, n)
-    (independent of the load), filtered over ``smooth_m`` with ``model.smooth_stiffness`` as
-    physics.md asks; the unloaded rail level is ``profile_mm`` (2, n, positive up).
-    """
-    KE = winkler_KE_kN_per_mm(u_MPa, 1.0, EI_Nm2, a_m)
-    KE = np.stack([smooth_stiffness(KE[r], dx_m, smooth_m) for r in range(2)])
-    return Track(float(s0_m), float(dx_m), KE[0], KE[1], profile_mm[0], profile_mm[1])
-
-
-def travel_track(track: Track, sign: int, s_ref_m: float) -> Track:
-    """``track`` (on ``s``) in the car's travel coordinate ``X = sign * (s - s_ref_m)``."""
-    if sign > 0:
-        x0 = track.x0_m - s_ref_m
-        return Track(x0, track.dx_m, track.KE_left_kN_per_mm, track.KE_right_kN_per_mm,
-                     track.profile_left_mm, track.profile_right_mm)
-    x0 = s_ref_m - (track.x0_m + track.dx_m * (track.n - 1))
-    return Track(x0, track.dx_m, track.KE_left_kN_per_mm[::-1].copy(),
-                 track.KE_right_kN_per_mm[::-1].copy(), track.profile_left_mm[::-1].copy(),
-                 track.profile_right_mm[::-1].copy())
-
-
 # ----------------------------------------------------------------------------- force laws
 #
 # The simulation side of the hidden effects (physics.md section 3), written here from the
@@ -356,7 +329,7 @@ class WheelFlat:
     [0, ``length_m``), ``xi`` the wheel's travel (m, car coordinate: axle 1's travel minus the
     wheel's offset) less ``phase_m``, modulo ``circumference_m``. Smooth (C1) at both ends."""
 
-    wheel: int  # index in model.WHEEL_NAMES (0 = 1L)
+    wheel: int  # index in car.WHEEL_NAMES (0 = 1L)
     length_m: float
     depth_m: float
     circumference_m: float
@@ -477,10 +450,10 @@ class RideLaws:
 BASELINE = RideLaws()
 
 
-def void_gap_m(track: Track, intervals, smooth_m: float = SMOOTH_M) -> np.ndarray:
+def void_gap_m(track: RideTrack, intervals, smooth_m: float = SMOOTH_M) -> np.ndarray:
     """Gap field (2, n) in m on ``track``'s grid: nodes inside an interval ``(s0_m, s1_m,
     g_left_mm, g_right_mm)`` (ends included; the largest gap where they overlap) take its
-    gap, 0 elsewhere, then smoothed like KE (``smooth_stiffness`` over ``smooth_m``: a point
+    gap, 0 elsewhere, then smoothed like KE (``smooth_KE`` over ``smooth_m``: a point
     spring cannot carry a sharper change, physics.md section 2)."""
     x = track.x_m
     gap = np.zeros((2, track.n))
@@ -488,10 +461,10 @@ def void_gap_m(track: Track, intervals, smooth_m: float = SMOOTH_M) -> np.ndarra
         inside = (x >= min(s0, s1)) & (x <= max(s0, s1))
         gap[0, inside] = np.maximum(gap[0, inside], gl * 1e-3)
         gap[1, inside] = np.maximum(gap[1, inside], gr * 1e-3)
-    return smooth_stiffness(gap, track.dx_m, smooth_m) if smooth_m > 0 else gap
+    return smooth_KE(gap, track.dx_m, smooth_m) if smooth_m > 0 else gap
 
 
-def cubic_laws(track: Track, y_c_mm: float, EI_Nm2: float, a_m: float,
+def cubic_laws(track: RideTrack, y_c_mm: float, EI_Nm2: float, a_m: float,
                P_max_N: float = P_CURVE_MAX_N, **base) -> RideLaws:
     """The cubic wheel law on ``track`` (its KE the smoothed Winkler KE of ``u1``): at each
     node the two-wheel curve of the modulus whose Winkler stiffness is the node's KE, so that
@@ -510,7 +483,7 @@ def cubic_laws(track: Track, y_c_mm: float, EI_Nm2: float, a_m: float,
     return RideLaws(contact="cubic", field=A, y_c_m=y_c, curve=curve, **base)
 
 
-def ride_laws(spec: dict | None, track: Track, *, voids=(), EI_Nm2: float,
+def ride_laws(spec: dict | None, track: RideTrack, *, voids=(), EI_Nm2: float,
               a_m: float) -> RideLaws:
     """The laws of a hidden effect's ``spec`` (``hidden.simulation_laws``: ``contact``
     (``void`` / ``cubic``), ``alpha``, ``y_c_mm``, ``c_t0_Ns_per_m``, ``c_t_exponent``,
@@ -531,30 +504,30 @@ def ride_laws(spec: dict | None, track: Track, *, voids=(), EI_Nm2: float,
     return RideLaws(**base)
 
 
-def static_state(params: VehicleParams, track: Track, laws: RideLaws, x_m: float,
+def static_state(params: VehicleParams, track: RideTrack, laws: RideLaws, x_m: float,
                  speed: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """State (39,) at rest in static equilibrium with axle 1 at ``x_m``: the linear solve of
-    ``model.static_equilibrium`` for the linear law, then (void, cubic) Newton on the 19
-    static equations with the law's springs (``_static_springs``)."""
-    y = Model(params, track, speed).static_state(float(x_m))
+    """State (39,) at rest in static equilibrium with axle 1 at ``x_m``: the synth car's linear
+    solve (``car.static_displacements``) for the linear law, then (void, cubic, a flat) Newton
+    on the 19 static equations with the law's springs (``_static_springs``)."""
+    track = RideTrack.of(track)
+    KE, r = track.at(float(x_m) - wheel_offsets_m(params), np.arange(8) % 2)
+    y = np.r_[syncar.static_displacements(params, KE, r), np.zeros(N_DOF), float(x_m)]
     if laws.contact == "linear" and laws.flat is None:
         return y
     par, tab, vtab = _packed(params, track, speed)
     law, fld, ctab = laws.packed(params, track.n)
-    K0, _ = stiffness_damping(params, 0.0, 0.0)
-    f_g = G_MPS2 * mass_vector(params) * np.r_[1.0, 0.0, 0.0, np.ones(4), np.zeros(4),
-                                               np.ones(8)]
+    K0, _ = syncar.suspension_matrices(params)
+    f_g = syncar.gravity_N(params)
     S, dS = np.empty(8), np.empty(8)
-    w = np.arange(Z_W0, N_DOF)
     floor = 1e-12 * f_g.max()  # round-off: an equilibrium already (a law at its baseline)
     for _ in range(60):
         _static_springs(y, par, tab, vtab, law, fld, ctab, S, dS)
         resid = K0 @ y[:N_DOF] - f_g
-        resid[w] += S
+        resid[WHEELS] += S
         if np.abs(resid).max() < floor:
             return y
         J = K0.copy()
-        J[w, w] += dS
+        J[WHEELS, WHEELS] += dS
         dq = np.linalg.solve(J, -resid)
         y[:N_DOF] += dq
         if np.abs(dq).max() < 1e-13 and np.abs(resid).max() < 1e-6 * f_g.max():
@@ -570,7 +543,7 @@ def atol_vector() -> np.ndarray:
     return np.r_[np.full(N_DOF, ATOL_M), np.full(N_DOF, ATOL_MPS), ATOL_X_M]
 
 
-def kink_positions(track: Track, offsets_m: np.ndarray, speed_x_m: np.ndarray,
+def kink_positions(track: RideTrack, offsets_m: np.ndarray, speed_x_m: np.ndarray,
                    x_lo_m: float, x_hi_m: float) -> np.ndarray:
     """Axle-1 positions in (x_lo_m, x_hi_m) where a wheel crosses a node of ``track`` or axle 1
     a node of the speed table: the kinks of the piecewise-polynomial input, sorted."""
@@ -588,14 +561,14 @@ def kink_positions(track: Track, offsets_m: np.ndarray, speed_x_m: np.ndarray,
 class Ride:
     """A reference ride's wheel loads at the requested outputs."""
 
-    Q_N: np.ndarray  # (8, n) in model.WHEEL_NAMES order
+    Q_N: np.ndarray  # (8, n) in car.WHEEL_NAMES order
     t_s: np.ndarray  # (n,) time since the car's start
     nfev: int
     n_steps: int
     wall_s: float
 
 
-def ride(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarray],
+def ride(params: VehicleParams, track: RideTrack, speed: tuple[np.ndarray, np.ndarray],
          x_start_m: float, x_out_m: np.ndarray, *, rtol: float = RTOL,
          atol: np.ndarray | None = None, breakpoints: bool = True,
          progress: Callable[[float], None] | None = None,
@@ -684,7 +657,7 @@ def ride(params: VehicleParams, track: Track, speed: tuple[np.ndarray, np.ndarra
     return Ride(Q, t_out, int(solver.nfev), n_steps, time.perf_counter() - wall)
 
 
-def run_loads(params: VehicleParams, track: Track, s_out_m: np.ndarray, sign: int,
+def run_loads(params: VehicleParams, track: RideTrack, s_out_m: np.ndarray, sign: int,
               s_first_m: float, speed_travel: tuple[np.ndarray, np.ndarray], *,
               lead_m: float = LEAD_M, rtol: float = RTOL,
               progress: Callable[[float], None] | None = None,
@@ -703,7 +676,7 @@ def run_loads(params: VehicleParams, track: Track, s_out_m: np.ndarray, sign: in
                 progress=progress, laws=tlaws)
 
 
-def wheel_load_history(s_m: np.ndarray, track: Track,
+def wheel_load_history(s_m: np.ndarray, track: RideTrack,
                        speed_travel: tuple[np.ndarray, np.ndarray], s_first_m: float,
                        vehicle: VehicleParams, direction: str = "increasing",
                        progress: Callable[[float], None] | None = None,

@@ -15,14 +15,14 @@ from pipeline.synth import deflection as dfl
 from pipeline.synth import fields, odometer, profile, truth
 from pipeline.synth import loads as ld
 from pipeline.synth import writer as wr
+from pipeline.synth.car import WHEEL_NAMES
 from pipeline.synth.curving import wheel_transfer_kN
 from pipeline.synth.hidden import acts_on
 from pipeline.synth.noise import AR1Noise, drift_mm
+from pipeline.synth.ride_track import RideTrack
 from pipeline.synth.streams import CHUNK_SAMPLES
 from pipeline.synth.streams import rng as _rng
 from pipeline.synth.track import Basin, Track
-from pipeline.vehicle.model import WHEEL_NAMES
-from pipeline.vehicle.model import Track as VehicleTrack
 from pipeline.vehicle.params import VehicleParams
 
 YAW_NOISE_DPS = 0.005
@@ -47,7 +47,7 @@ def stage(progress: Callable | None, stage: str) -> Callable[[float], None] | No
 def write_run(folder: Path, plan: odometer.RunPlan, track: Track, basin: Basin, P_kN: float,
               sensor: SensorConfig, vehicle: VehicleParams, effects: Mapping[str, dict],
               seed: int, streams: tuple[str, str, str, str], gz: bool,
-              progress: Callable | None, stage_name: str, vtrack: VehicleTrack | None = None,
+              progress: Callable | None, stage_name: str, vtrack: RideTrack | None = None,
               load_channels: bool = False, laws: ld.RideLaws | None = None,
               noise: AR1Noise | None = None) -> tuple[dict, dict]:
     """Write one run's deflection.csv in chunks; returns its truth summary (mapping) and its
@@ -185,7 +185,7 @@ def plan_validation(seed: int, run_id: str, direction: str, length_m: float, km:
 
 
 def write_validation(folder: Path, plan: odometer.RunPlan, tags: list[dict],
-                     vtrack: VehicleTrack, car: VehicleParams, milepost0: float, date: dt.date,
+                     vtrack: RideTrack, car: VehicleParams, milepost0: float, date: dt.date,
                      seed: int, gz: bool, progress: Callable | None,
                      laws: ld.RideLaws | None = None,
                      transfer: Callable | None = None) -> tuple[dict, dict]:
@@ -246,7 +246,7 @@ def write_validation(folder: Path, plan: odometer.RunPlan, tags: list[dict],
             "rtol": ld.RTOL, "atol_m": ld.ATOL_M, "atol_mps": ld.ATOL_MPS,
             "force_laws": "baseline" if laws is None else laws.describe(),
             "KE": "two-wheel Winkler KE of the fine-grid u, "
-            f"smoothed with smooth_stiffness over {ld.SMOOTH_M:g} m",
+            f"smoothed over {ld.SMOOTH_M:g} m (Gaussian sd {ld.SMOOTH_M / 2:g} m)",
             "start": f"at rest in static equilibrium {ld.LEAD_M:g} m before the first sample",
             "nfev": res.nfev, "steps": res.n_steps},
     }

@@ -41,7 +41,7 @@ class Track:
 
     def profile_at(self, x: np.ndarray) -> np.ndarray:
         """Unloaded rail level (mm, up), shape (2, m), at ``x`` (m): the curve the rides run
-        on (``loads.fine_track``: the vehicle model's cubic Hermite through the nodes with
+        on (``ride_track.RideTrack``: the cubic Hermite through the nodes with
         Catmull-Rom slopes), so that the geometry car and the sensor see the rail the truth
         car rides. Linear reading would differ from it by up to 29 % of a 1 m wave's amplitude
         between nodes, which the rides would feel and no measurement could show."""
@@ -57,7 +57,7 @@ class Track:
     @functools.cached_property
     def _prof_step_mm(self) -> np.ndarray:
         """Catmull-Rom node slopes of the profile, mm per grid step (one-sided at the ends:
-        ``np.gradient``, as ``pipeline.vehicle.model.Track.r_step_m`` for the rides)."""
+        ``np.gradient``, as ``ride_track.RideTrack.r_step_m`` for the rides)."""
         return np.gradient(self.prof_mm, axis=-1)
 
     def curvature_deg_at(self, x: np.ndarray) -> np.ndarray:

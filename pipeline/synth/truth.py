@@ -72,9 +72,9 @@ def conventions(P_kN: float, body_centre_m: float, hidden: str | Sequence[str] |
                    "actual load P (runs.<run>.P_left_kN / P_right_kN, per sample)")
         c["dynamic_load"] = ("P = axle-1 wheel load (instantaneous, unfiltered) of the run's "
                              "car ridden over the truth track at the run's true speed: "
-                             "vehicle model of physics.md section 2, baseline force laws, KE "
+                             "the synth's own car (physics.md section 2), baseline force laws, KE "
                              "= fine-grid two-wheel Winkler KE smoothed over 1 m "
-                             "(smooth_stiffness), unloaded rail level = fine-grid profile; "
+                             "(Gaussian sd 0.5 m), unloaded rail level = fine-grid profile; "
                              "start at rest in static equilibrium 60 m before the first "
                              "sample; scipy DOP853 (pipeline.synth.loads)")
     laws = ("the hidden effect's force laws (hidden_effect.force_laws, physics.md section 3 "
@@ -139,7 +139,7 @@ _FORCE_LAW_TEXT = {
                         "(curve.CubicCurve); A linear between nodes",
     "void": "wheel spring law alpha KE y for y < g, alpha KE g + KE (y - g) beyond; g = "
             "the void interval's gap per rail on the fine-grid nodes inside it (s_start_m "
-            "to s_end_m, wheel position), 0 elsewhere, smoothed like KE (smooth_stiffness, "
+            "to s_end_m, wheel position), 0 elsewhere, smoothed like KE (Gaussian sd 0.5 m, "
             "1 m)",
     "track_damping": "damping under each wheel c_t = c_t0 (KE / 50 kN/mm)^n, KE the "
                      "smoothed track KE at the wheel",
