@@ -475,15 +475,17 @@ def test_basins_at_a_load_per_sample():
 
 def test_the_generator_imports_nothing_it_tests():
     """The truth is made by the direct route only: importing the whole generator (a fresh
-    interpreter) loads neither the pipeline's inversion tables, nor its fast integrator, its
-    wheel laws, its effects, the chain nor the lab."""
+    interpreter) loads neither the pipeline's inversion tables, nor its vehicle model (the
+    synth car is its own, tests/test_synth_car.py), its integrators, its wheel laws, its
+    effects, the chain nor the lab."""
     import subprocess
     import sys
 
     code = ("import sys, pipeline.synth, pipeline.synth.generate, pipeline.synth.loads, "
             "pipeline.synth.curving, pipeline.synth.noise, pipeline.synth.score; "
             "print([m for m in sys.modules if m.startswith(('pipeline.stiffness', "
-            "'pipeline.vehicle.integrate', 'pipeline.vehicle.laws', 'pipeline.effects', "
+            "'pipeline.vehicle.model', 'pipeline.vehicle.integrate', 'pipeline.vehicle.laws', "
+            "'pipeline.vehicle.reference', 'pipeline.effects', "
             "'pipeline.chain', 'pipeline.lab'))])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
