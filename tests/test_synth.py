@@ -25,6 +25,7 @@ from pipeline.synth import deflection as dfl
 from pipeline.synth import loads as ld
 from pipeline.synth.generate import build_track
 from pipeline.synth.hidden import ACTS_ON, simulation_laws
+from pipeline.synth.ride_track import FIELDS
 from pipeline.vehicle.model import (
     WHEEL_NAMES,
     ForceLaws,
@@ -581,7 +582,7 @@ def test_compiled_hidden_laws_are_model_rhs(law):
         # + 0.1 um everywhere: model.spring_force takes a zero gap for a void when y < 0 (the
         # wheel lifted), the kernels and physics.md ("over intervals") do not; off that edge
         # case the laws are the same
-        gap = ld.smooth_stiffness(gap, tr.dx_m, 1.0) + 1e-7
+        gap = ld.smooth_KE(gap, tr.dx_m, 1.0) + 1e-7
         ours = ld.RideLaws(contact="void", alpha=0.3, field=gap)
         theirs = dict(contact="void", alpha=0.3, field_left=gap[0], field_right=gap[1])
     model = Model(car_m if law == "friction_wedge" else car, tr, sp, ForceLaws(**theirs))
@@ -609,7 +610,7 @@ def test_travel_time_and_reversed_track():
     assert np.max(np.abs(ld.travel_time_s(x, (xs, vs)) - np.interp(x, fine, t_num))) < 1e-9
     rng = np.random.default_rng(4)
     tr = _random_track(rng)
-    rev = ld.travel_track(tr, -1, 60.0)  # X = 60 - s
+    rev = Track(*(getattr(ld.travel_track(tr, -1, 60.0), f) for f in FIELDS))  # X = 60 - s
     X = rng.uniform(-30.0, 70.0, 50)
     rail = rng.integers(0, 2, 50)
     assert np.allclose(rev.KE_at(X, rail), tr.KE_at(60.0 - X, rail), rtol=1e-12)
@@ -828,7 +829,7 @@ def test_geometry_and_sensor_read_the_rail_the_truth_car_rides():
                          6.4e6, 1.78)  # EI and axle spacing only set KE, not the level
     s = np.random.default_rng(2).uniform(5.0, 995.0, 4000)
     for r in range(2):
-        level = -ride.rail_at(s, np.full(s.size, r, dtype=np.int64))[0] * 1e3  # mm, up
+        level = -ride.at(s, np.full(s.size, r, dtype=np.int64))[1] * 1e3  # mm, up
         np.testing.assert_allclose(track.profile_at(s)[r], level, rtol=0, atol=1e-9)
     nodes = track.grid.s0_m + fields.DX_M * np.arange(100, 200)
     np.testing.assert_allclose(track.profile_at(nodes), track.prof_mm[:, 100:200], atol=1e-12)
