@@ -237,10 +237,10 @@ def test_a_located_void_row_says_where_and_with_what_evidence():
 
 
 def test_a_void_at_a_stiffness_step_is_reported_as_such():
-    """A located void within 20 m of a 3x stiffness step (a bridge's end) carries the step's
+    """A located void within 30 m of a 3x stiffness step (a bridge's end) carries the step's
     ratio, its note says so, and a missing void whose every interval is at a step is
     flagged in the conclusion (the model's own error at a step looks like a void); on
-    uniform track, or 30 m past the step, the ratio is 1 and nothing is said."""
+    uniform track, or 40 m past the step, the ratio is 1 and nothing is said."""
     from pipeline.lab.stepwise import lab_conclusion, located_text
 
     s = np.arange(5.0, 2000.0, 10.0)
@@ -254,11 +254,11 @@ def test_a_void_at_a_stiffness_step_is_reported_as_such():
 
     assert at(990.0) == pytest.approx(3.0)
     assert at(500.0) == pytest.approx(1.0)
-    assert at(1030.0) == pytest.approx(1.0)
+    assert at(1040.0) == pytest.approx(1.0)
     step = {"milepost_start": 100.6, "milepost_end": 100.6025, "length_m": 4.0, "rail": "both",
             "ke_step_ratio": at(990.0)}
     plain = {**step, "milepost_start": 100.3, "ke_step_ratio": at(500.0)}
-    assert "at a stiffness step: KE x3.0" in located_text({"intervals": [step]})
+    assert "at a stiffness step: KE x3.0 within 30 m" in located_text({"intervals": [step]})
     assert "stiffness step" not in located_text({"intervals": [plain]})
     flagged = lab_conclusion(["void:g_mm=1"], [], {"void": {"intervals": [step]}})
     assert flagged.startswith("missing: void; every void interval lies at a stiffness step")

@@ -20,7 +20,7 @@ from pipeline.lab import diagnose as dg
 from pipeline.lab.candidates import excluded_by
 from pipeline.lab.fit import REFINE, Tried, confirm_candidate, try_candidate
 from pipeline.lab.judge import diagnosis_row, judge_step, source_groups, unavailable_row
-from pipeline.lab.voids import STEP_RATIO
+from pipeline.lab.voids import STEP_RATIO, STEP_REACH_M
 
 VERDICT_ORDER = {"missing": 0, "not_identifiable": 1, "not_supported": 2, "not_tried": 3}
 
@@ -255,7 +255,8 @@ def located_text(record: dict) -> str:
         g = f", g {v['g_mm']:.2f} mm" if v.get("g_mm") is not None else ""
         rms = (f", RMS {v['rms_before_noise_units']:.2f} -> {v['rms_after_noise_units']:.2f}"
                if v.get("rms_before_noise_units") is not None else "")
-        step = (f", at a stiffness step: KE x{v['ke_step_ratio']:.1f} within 20 m, a void or "
+        step = (f", at a stiffness step: KE x{v['ke_step_ratio']:.1f} within "
+                f"{STEP_REACH_M:.0f} m, a void or "
                 "the model's error at the step" if (v.get("ke_step_ratio") or 1.0) >= STEP_RATIO
                 else "")
         parts.append(f"{v['milepost_start']:.5f}-{v['milepost_end']:.5f} "

@@ -59,8 +59,9 @@ EXPLAINED_SHARE = 0.99  # energy (a strong void's last few per cent read as void
 BLOCK_BEFORE_M = 25.0  # no start this far before a located void's error: the same void
 ENVELOPE_M = 3.0  # a template's energy is smoothed over this: where, not the exact waveform
 STEP_RATIO = 2.0  # a located void this close to a stiffness step of this ratio or more (a
-STEP_REACH_M = 20.0  # bridge, a switch, a crossing) is at a step: the model's own error there
-# (the KE profile's smoothing, docs/physics.md) looks like a void to every run
+STEP_REACH_M = 30.0  # bridge, a switch, a crossing) is at a step: the model's own error there
+# (the KE profile's smoothing, docs/physics.md) looks like a void to every run, and the car
+# carries it on for a few tens of metres (a located void's error reaches 40 m past it)
 
 
 @dataclass(frozen=True)
