@@ -4,7 +4,7 @@ deflection log, no void intervals in any survey.toml, the noise what it is. Prin
 
     .venv/bin/python bench/bench_diagnose.py [--out /tmp/bench_lab] [--km 4]
         [--parts matrix,clean,outside,pairs,timing] [--clean 10] [--per 3]
-        [--timing-km 12] [--naive OLD_CHECKOUT] [--report-only]
+        [--timing-km 12] [--naive OLD_CHECKOUT] [--report-only] [--reuse --log NEW.jsonl]
 
 Parts (docs/lab.md "Bench results", issue targets in brackets):
 
@@ -153,16 +153,19 @@ def strongest_left_z(summary: dict) -> float | None:
 
 
 def run_case(out: Path, part: str, hidden, params: dict, seed: int, km: float,
-             noise: str = "white 0.15 mm") -> dict:
+             noise: str = "white 0.15 mm", reuse: bool = False) -> dict:
     tag = ("+".join(hidden) if isinstance(hidden, (list, tuple)) else hidden) or "clean"
     digest = hashlib.sha256(f"{part}|{tag}|{noise}".encode()).hexdigest()[:4]
     name = f"B{seed}-{digest}"  # no hint in the id
-    t0 = time.perf_counter()
-    root = make_survey(out, name, hidden, params, seed, km, *NOISES[noise])
-    truth = json.loads((out / "in" / f"{name}.truth.json").read_text())
-    t_synth = time.perf_counter() - t0
     work = out / "work" / name
-    t_chain = chain_to_compare(root, work)
+    t0 = time.perf_counter()
+    if reuse and (work / "compare.json").exists():  # the survey and its compared model run
+        root, t_synth, t_chain = out / "in" / name, 0.0, 0.0
+    else:
+        root = make_survey(out, name, hidden, params, seed, km, *NOISES[noise])
+        t_synth = time.perf_counter() - t0
+        t_chain = chain_to_compare(root, work)
+    truth = json.loads((out / "in" / f"{name}.truth.json").read_text())
     t = time.perf_counter()
     s = chain.diagnose_step(root, work, chain.ChainOptions())
     t_diag = time.perf_counter() - t
@@ -385,11 +388,15 @@ def main() -> None:
     ap.add_argument("--naive-parts", default="matrix,outside,pairs",
                     help="the parts whose surveys the naive lab diagnoses too")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep each case's survey and compared model run found in OUT: "
+                         "re-run only the diagnosis (a new lab on the same surveys)")
+    ap.add_argument("--log", default="results.jsonl", help="the results file in OUT")
     ap.add_argument("--max-gib", type=float, default=12.0)
     args = ap.parse_args()
     limit_memory(args.max_gib)
     args.out.mkdir(parents=True, exist_ok=True)
-    log = args.out / "results.jsonl"
+    log = args.out / args.log
     results = ([json.loads(x) for x in log.read_text().splitlines() if x.strip()]
                if log.exists() else [])
     if not args.report_only:
@@ -398,7 +405,7 @@ def main() -> None:
                                                          args.clean, args.km, args.timing_km):
             if (part, json.dumps(hidden), seed, noise) in done:
                 continue
-            r = run_case(args.out, part, hidden, params, seed, km, noise)
+            r = run_case(args.out, part, hidden, params, seed, km, noise, args.reuse)
             r["km"] = km
             if args.naive is not None and part in args.naive_parts.split(","):
                 r["naive"] = naive_case(args.naive, args.out, r)
