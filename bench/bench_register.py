@@ -25,8 +25,9 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 from _machine import cpu_name  # noqa: E402  (bench/_machine.py)
 
-from pipeline import chain  # noqa: E402
 from pipeline.lab.register import Registration  # noqa: E402
+from pipeline.steps.align import run_fit, run_reference  # noqa: E402
+from pipeline.steps.workdir import read_validated  # noqa: E402
 from pipeline.survey import open_survey  # noqa: E402
 from pipeline.synth.score import position_error_m  # noqa: E402
 
@@ -41,9 +42,9 @@ def position_errors(root: Path, work: Path) -> dict | None:
         return None
     reg = Registration.load(path)
     truth = json.loads(root.with_name(root.name + ".truth.json").read_text())
-    reference = chain._run_reference(folder, work)
-    prefix, sign, _, fit = chain._run_fit(folder, work, run, reference)
-    odo = chain._validated(work, f"{prefix}/wheel_loads")["odometer_m"].to_numpy()
+    reference = run_reference(folder, work)
+    prefix, sign, _, fit = run_fit(folder, work, run, reference)
+    odo = read_validated(work, f"{prefix}/wheel_loads")["odometer_m"].to_numpy()
     s0 = json.loads((work / "derived" / "track" / "meta.json").read_text())["s0_m"]
     mapping = truth["mapping"]["validation"]
     x = sign * (fit.s_of_odometer(odo) - s0)  # the model's chainage by tags

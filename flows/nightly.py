@@ -12,8 +12,8 @@ from pathlib import Path
 from prefect import flow, get_run_logger
 
 from flows.survey import USER_ERROR, process_survey
-from pipeline import chain
 from pipeline.errors import TrackstiffError
+from pipeline.steps import ChainOptions, processing_key
 from pipeline.survey import content_sha256, open_survey
 from pipeline.warehouse import read_manifest
 
@@ -30,7 +30,7 @@ class InboxItem:
 
 
 def scan_inbox(inbox: str | Path, warehouse: str | Path,
-               options: chain.ChainOptions | None = None) -> list[InboxItem]:
+               options: ChainOptions | None = None) -> list[InboxItem]:
     """Classify every survey folder (one holding survey.toml) of ``inbox``.
 
     Two folders with the same survey_id are both refused (which one is right cannot be told);
@@ -39,14 +39,14 @@ def scan_inbox(inbox: str | Path, warehouse: str | Path,
     inbox = Path(inbox)
     if not inbox.is_dir():
         raise TrackstiffError(f"{inbox}: inbox folder not found")
-    options = options or chain.ChainOptions()
+    options = options or ChainOptions()
     published = read_manifest(Path(warehouse))["surveys"]
     items: list[InboxItem] = []
     by_id: dict[str, list[int]] = {}
     for folder in sorted(p for p in inbox.iterdir() if (p / "survey.toml").is_file()):
         try:
             sid = open_survey(folder).config.survey_id
-            key = chain.processing_key(content_sha256(folder), options)
+            key = processing_key(content_sha256(folder), options)
         except TrackstiffError as exc:
             items.append(InboxItem(folder, None, None, "error", str(exc)))
             continue

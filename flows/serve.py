@@ -16,8 +16,8 @@ from prefect import flow, get_run_logger
 from prefect.states import Failed
 
 from flows.nightly import nightly_flow, scan_inbox
-from pipeline import chain
 from pipeline.errors import TrackstiffError
+from pipeline.steps import ChainOptions
 
 FLOW_NAME = "nightly-inbox"
 DEFAULT_CRON = "0 2 * * *"
@@ -36,7 +36,7 @@ def nightly_inbox(inbox: str, warehouse: str, inversion: str = "winkler",
     """
     logger = get_run_logger()
     try:
-        items = scan_inbox(inbox, warehouse, chain.ChainOptions(inversion, tuple(effects or ())))
+        items = scan_inbox(inbox, warehouse, ChainOptions(inversion, tuple(effects or ())))
     except TrackstiffError as exc:
         logger.error(str(exc))
         return Failed(message=str(exc))
@@ -94,7 +94,7 @@ def inbox_deployment(inbox: str | Path, warehouse: str | Path, cron: str = DEFAU
     inbox = Path(inbox).resolve()
     if not inbox.is_dir():
         raise TrackstiffError(f"{inbox}: inbox folder not found")
-    chain.ChainOptions(inversion, tuple(effects or ()))  # bad options fail now, not at 2 am
+    ChainOptions(inversion, tuple(effects or ()))  # bad options fail now, not at 2 am
     try:
         schedule = CronSchedule(cron=cron, timezone=timezone)
     except ValueError as exc:  # pydantic's ValidationError is a ValueError

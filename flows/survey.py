@@ -17,11 +17,12 @@ from prefect import flow, get_run_logger, task
 from prefect.states import Failed
 
 from flows.runners import task_runner_from_settings
-from pipeline import chain, fsio
+from pipeline import fsio, steps
 from pipeline.errors import TrackstiffError, system_problem
 from pipeline.gc import prune_work
 from pipeline.locks import survey_lock
 from pipeline.simulate import CASES
+from pipeline.steps import ChainOptions, StepContext, processing_key
 from pipeline.survey import content_sha256, open_survey
 from pipeline.warehouse import WORK, ensure_catalogue, publish, published_key
 
@@ -74,22 +75,22 @@ def _step(name: str) -> Callable:
 
 @_step("ingest")
 def ingest_task(survey_dir: str, work_dir: str, key: str) -> dict:
-    return chain.ingest_step(survey_dir, work_dir)
+    return steps.ingest.run(StepContext.open(survey_dir, work_dir))
 
 
 @_step("align")
 def align_task(survey_dir: str, work_dir: str, key: str) -> dict:
-    return chain.align_step(survey_dir, work_dir)
+    return steps.align.run(StepContext.open(survey_dir, work_dir))
 
 
 @_step("invert")
 def invert_task(survey_dir: str, work_dir: str, key: str, options: dict) -> dict:
-    return chain.invert_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)))
+    return steps.invert.run(_context(survey_dir, work_dir, options))
 
 
 @_step("simulate_prepare")
 def simulate_prepare_task(survey_dir: str, work_dir: str, key: str, options: dict) -> dict:
-    return chain.simulate_prepare_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)))
+    return steps.simulate.prepare(_context(survey_dir, work_dir, options))
 
 
 def _batch_cache_key(context: Any, parameters: dict[str, Any]) -> str | None:
@@ -105,23 +106,22 @@ def _batch_cache_key(context: Any, parameters: dict[str, Any]) -> str | None:
 @_user_errors_fail
 def simulate_batch_task(survey_dir: str, work_dir: str, key: str, options: dict, case: str,
                         index: int) -> str:
-    return chain.simulate_batch_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)),
-                                     case, index)
+    return steps.simulate.run_batch(_context(survey_dir, work_dir, options), case, index)
 
 
 @_step("compare")
 def compare_task(survey_dir: str, work_dir: str, key: str, options: dict) -> dict:
-    return chain.compare_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)))
+    return steps.compare.run(_context(survey_dir, work_dir, options))
 
 
 @_step("anomalies")
 def anomalies_task(survey_dir: str, work_dir: str, key: str, options: dict) -> dict:
-    return chain.anomalies_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)))
+    return steps.anomalies.run(_context(survey_dir, work_dir, options))
 
 
 @_step("assemble")
 def assemble_task(survey_dir: str, work_dir: str, key: str, options: dict) -> dict:
-    return chain.assemble_step(survey_dir, work_dir, chain.ChainOptions(**_opts(options)))
+    return steps.publish.run(_context(survey_dir, work_dir, options))
 
 
 @task(name="publish")
@@ -135,9 +135,11 @@ def publish_task(warehouse: str, staged: dict) -> str:
     )
 
 
-def _opts(options: dict) -> dict:
-    return {**options, "effects": tuple(options.get("effects", ())),
+def _context(survey_dir: str, work_dir: str, options: dict) -> StepContext:
+    """A task's step context: the paths and options (as JSON) it was given."""
+    opts = {**options, "effects": tuple(options.get("effects", ())),
             "effect_modules": tuple(options.get("effect_modules", ()))}
+    return StepContext.open(survey_dir, work_dir, ChainOptions(**opts))
 
 
 def _check(state: Any) -> Any:
@@ -167,11 +169,11 @@ def process_survey(
     ``effect_modules``: user effects (``.py`` files or dotted module names) to load."""
     logger = get_run_logger()
     try:
-        options = chain.ChainOptions(inversion=inversion, effects=tuple(effects or ()),
+        options = ChainOptions(inversion=inversion, effects=tuple(effects or ()),
                                      effect_modules=tuple(effect_modules or ()))
         folder = open_survey(survey_dir)
         sid = folder.config.survey_id
-        key = chain.processing_key(content_sha256(folder.root), options)
+        key = processing_key(content_sha256(folder.root), options)
         ensure_catalogue(warehouse)
         if not force and published_key(Path(warehouse), sid) == key:
             logger.info("%s: unchanged since its last publication, skipped", sid)
@@ -192,7 +194,7 @@ def process_survey(
 
 
 def _process_locked(survey_dir: str, warehouse: str, sid: str, key: str,
-                    options: chain.ChainOptions, force: bool, simulate: bool) -> dict:
+                    options: ChainOptions, force: bool, simulate: bool) -> dict:
     """The survey's chain, its lock held: nobody else writes its work folders meanwhile."""
     logger = get_run_logger()
     if not force and published_key(Path(warehouse), sid) == key:  # the run we waited for

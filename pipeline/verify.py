@@ -311,7 +311,8 @@ def _move_foreign(warehouse: Path, rel: str) -> None:
 def _rebuild(warehouse: Path, sid: str, paths: list[str]) -> list[str]:
     """Run the survey's chain again from its raw inputs (a fresh work folder, its lock held);
     put back the files that come out bit-identical, republish if any does not."""
-    from pipeline import chain
+    from pipeline import steps
+    from pipeline.steps import ChainOptions, StepContext
 
     m = read_manifest(warehouse)
     entry = m["surveys"][sid]
@@ -319,21 +320,22 @@ def _rebuild(warehouse: Path, sid: str, paths: list[str]) -> list[str]:
     if not (source / "survey.toml").is_file():
         raise TrackstiffError(f"{sid}: its raw inputs {source} are gone: cannot rebuild")
     opts = entry.get("options") or {}
-    options = chain.ChainOptions(opts.get("inversion", "winkler"),
-                                 tuple(opts.get("effects", ())), opts.get("y_c_mm", 5.0),
-                                 tuple(opts.get("effect_modules", ())))
+    options = ChainOptions(opts.get("inversion", "winkler"),
+                           tuple(opts.get("effects", ())), opts.get("y_c_mm", 5.0),
+                           tuple(opts.get("effect_modules", ())))
     with survey_lock(warehouse, sid):
         work = warehouse / WORK / sid / entry["key"][:16]
         fsio.rmtree(work)
         work.mkdir(parents=True)
-        chain.ingest_step(source, work)
-        chain.align_step(source, work)
-        chain.invert_step(source, work, options)
+        ctx = StepContext.open(source, work, options)
+        steps.ingest.run(ctx)
+        steps.align.run(ctx)
+        steps.invert.run(ctx)
         if "wheel_loads" in entry["files"]:
-            chain.simulate_step(source, work, options)
-        chain.compare_step(source, work, options)
-        chain.anomalies_step(source, work, options)
-        staged = chain.assemble_step(source, work, options)
+            steps.simulate.run(ctx)
+        steps.compare.run(ctx)
+        steps.anomalies.run(ctx)
+        staged = steps.publish.run(ctx)
         with writer_lock(warehouse):
             m = read_manifest(warehouse)
             same = m["surveys"].get(sid, {}).get("publication") == entry["publication"]

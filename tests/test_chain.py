@@ -227,13 +227,16 @@ def test_small_batches_give_the_same_outputs(tmp_path, monkeypatch, direction):
     values are compared exactly; the geometry offset and the geometry's mileposts to 1e-9 m
     (its whole-run correlation is summed block by block: float rounding only) and the 10 m
     means to 1e-12 (sums in parts)."""
-    from pipeline import align, chain, ingest
+    from pipeline import align, ingest
+    from pipeline.steps import batches
+    from pipeline.steps import invert as invert_step
     from pipeline.survey import M_PER_MI, content_sha256
 
     folder = synth_survey(tmp_path / "in", km=3.0, seed=14, direction=direction)
     whole = _steps(folder, tmp_path / "whole")
     # (INVERT_BATCH_ROWS stays: it sets the row order, rail L then R per batch)
-    for mod, name, value in ((chain, "ALIGN_BATCH_ROWS", 997), (chain, "INVERT_SLICE_ROWS", 700),
+    for mod, name, value in ((batches, "ALIGN_BATCH_ROWS", 997),
+                             (invert_step, "INVERT_SLICE_ROWS", 700),
                              (align, "BLOCK_POINTS", 6000), (ingest, "CHUNK_BYTES", 50_000)):
         monkeypatch.setattr(mod, name, value)
     cut = _steps(folder, tmp_path / "cut")

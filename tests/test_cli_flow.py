@@ -107,9 +107,9 @@ def test_nightly_refuses_duplicate_survey_ids_and_processes_the_rest(tmp_path, e
     assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 2
     assert "HO-OTHER: unchanged, skipped" in capsys.readouterr().out
     # an upgraded library (another code digest) re-processes it once
-    from pipeline import chain
+    from pipeline.steps import options
 
-    monkeypatch.setattr(chain, "code_sha256", lambda: "an upgraded library")
+    monkeypatch.setattr(options, "code_sha256", lambda: "an upgraded library")
     assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 2
     assert "1 published, 0 unchanged" in capsys.readouterr().out
     assert main(["nightly", str(inbox), "--warehouse", str(wh)]) == 2

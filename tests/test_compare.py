@@ -92,18 +92,19 @@ def test_validation_run_is_placed_by_its_loads(lab):
     against the synth truth falls to a centimetre or two, and it is compared beyond the tags.
     Measured 2026-12-14: 0.053 m RMS (0.232 max) by tags, 0.020 m RMS (0.008 m median)
     registered; the rest is the main run's own position error, which places the model."""
-    from pipeline import chain
     from pipeline.lab.register import Registration
+    from pipeline.steps.align import run_fit, run_reference
+    from pipeline.steps.workdir import read_validated
     from pipeline.survey import open_survey
     from pipeline.synth.score import position_error_m
 
     work = lab[("work", None, ())]
     folder = open_survey(lab["folders"][None])
     truth = json.loads(folder.root.with_name(folder.root.name + ".truth.json").read_text())
-    reference = chain._run_reference(folder, work)
+    reference = run_reference(folder, work)
     run = folder.validation[0]
-    prefix, sign, _, fit = chain._run_fit(folder, work, run, reference)
-    odo = chain._validated(work, f"{prefix}/wheel_loads")["odometer_m"].to_numpy()
+    prefix, sign, _, fit = run_fit(folder, work, run, reference)
+    odo = read_validated(work, f"{prefix}/wheel_loads")["odometer_m"].to_numpy()
     s0 = json.loads((work / "derived" / "track" / "meta.json").read_text())["s0_m"]
     x = sign * (fit.s_of_odometer(odo) - s0)
     err = position_error_m(truth["mapping"]["validation"], odo, fit.s_of_odometer(odo))

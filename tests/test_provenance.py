@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 
 from pipeline import chain, provenance
+from pipeline.steps import options as step_options
 
 
 def _digest_of(pkg, monkeypatch) -> str:
@@ -38,5 +39,5 @@ def test_processing_key_changes_with_the_code(monkeypatch):
     options = chain.ChainOptions()
     key = chain.processing_key("0" * 64, options)
     assert chain.processing_key("0" * 64, options) == key
-    monkeypatch.setattr(chain, "code_sha256", lambda: "another library")
+    monkeypatch.setattr(step_options, "code_sha256", lambda: "another library")
     assert chain.processing_key("0" * 64, options) != key

@@ -79,7 +79,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str],
                    scrub_gb: float | None = None) -> int:
     from flows.nightly import nightly_flow, scan_inbox
-    from pipeline.chain import ChainOptions
+    from pipeline.steps import ChainOptions
     from pipeline.warehouse import ensure_catalogue
 
     t0 = time.perf_counter()

@@ -141,7 +141,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
     tried = checks.candidates(args.candidates)
     checks.published(args.warehouse, args.survey_id)
-    from pipeline.chain import ChainOptions, assemble_step, diagnose_step
+    from pipeline import steps
+    from pipeline.steps import ChainOptions, StepContext
     from pipeline.warehouse import publish
 
     warehouse = Path(args.warehouse).resolve()
@@ -152,10 +153,10 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
                               "`trackstiff run --force`")
     options = ChainOptions(**json.loads((work / "compare.json").read_text())["options"])
     quiet = args.json or args.quiet
-    summary = diagnose_step(entry["source_dir"], work, options, seed=args.seed,
-                            candidates=tried,
-                            progress=None if quiet else (lambda m: print(m, file=sys.stderr)))
-    staged = assemble_step(entry["source_dir"], work, options)  # with derived/diagnosis
+    ctx = StepContext.open(entry["source_dir"], work, options)
+    summary = steps.diagnose.run(ctx, seed=args.seed, candidates=tried,
+                                 progress=None if quiet else (lambda m: print(m, file=sys.stderr)))
+    staged = steps.publish.run(ctx)  # with derived/diagnosis
     publish(warehouse, staged["survey_id"], staged["line_id"], staged["tables"],
             key=staged["key"], content_sha256=staged["content_sha256"],
             source_dir=staged["source_dir"])

@@ -27,7 +27,7 @@ from pipeline.ingest._read import Layout
 from pipeline.ingest._source import Header, Source, bytes_per_line, chunks, read_header
 from schemas import NUMERIC, Table
 
-__all__ = ["REJECTED_SCHEMA", "IngestResult", "ingest_csv", "valid_schema"]
+__all__ = ["REJECTED_SCHEMA", "Background", "IngestResult", "ingest_csv", "valid_schema"]
 
 REJECTED_SCHEMA = pa.schema(
     [
