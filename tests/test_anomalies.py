@@ -21,7 +21,6 @@ import polars as pl
 import pytest
 from polars.testing import assert_frame_equal
 
-import pipeline.anomalies as anomalies
 from pipeline.anomalies import (
     load_anomalies,
     load_anomalies_polars,
@@ -31,6 +30,8 @@ from pipeline.anomalies import (
     stiffness_anomalies,
     stiffness_anomalies_polars,
 )
+from pipeline.anomalies import stiffness_transition as transition_kind
+from pipeline.anomalies.reading import twin_files
 from pipeline.chain import SurveyChain
 from pipeline.errors import SurveyError
 from pipeline.survey import M_PER_MI
@@ -475,12 +476,12 @@ def test_fast_load_route_equals_the_polars_route_for_every_kind(th, tmp_path):
         wl.filter(pl.col("stiffness_case") == case).sort(chunk, "wheel", maintain_order=True) \
             .write_parquet(paths[-1], row_group_size=3000)
     _same_rows(load_anomalies(paths, feats, th, model_run_id="sim-1", chunk_rows=7000), old)
-    assert anomalies._twins(paths) == {1: 0}  # one grid, proven: positions read once
+    assert twin_files(paths) == {1: 0}  # one grid, proven: positions read once
     # the constant run stored in other row groups: no longer provably the same grid
     wl.filter(pl.col("stiffness_case") == "constant").sort(chunk, "wheel", maintain_order=True) \
         .write_parquet(tmp_path / "constant-other.parquet", row_group_size=2000)
     other = [paths[0], tmp_path / "constant-other.parquet"]
-    assert anomalies._twins(other) == {}
+    assert twin_files(other) == {}
     _same_rows(load_anomalies(other, feats, th, model_run_id="sim-1", chunk_rows=7000), old)
     # the wheels interleaved row by row (grouped by hashing, not by runs of rows)
     _same_rows(load_anomalies(wl.sort("milepost", "stiffness_case", "wheel"), feats, th,
@@ -536,8 +537,8 @@ def _busy_stiffness(rng: np.random.Generator, length_m: float = 4000.0) -> pl.Da
 
 
 def test_fast_stiffness_route_equals_the_polars_route(th, tmp_path, monkeypatch):
-    two_pass, real = [], anomalies._transitions_two_pass  # when the one-pass guess fails
-    monkeypatch.setattr(anomalies, "_transitions_two_pass",
+    two_pass, real = [], transition_kind.transitions_two_pass  # the one-pass guess failed
+    monkeypatch.setattr(transition_kind, "transitions_two_pass",
                         lambda *a, **k: two_pass.append(1) or real(*a, **k))
     rng = np.random.default_rng(5)
     st = _busy_stiffness(rng)
