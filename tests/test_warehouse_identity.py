@@ -3,14 +3,12 @@ published (issue 14: a refactor keeps behaviour): every view's rows, sorted, has
 committed fingerprint (``tests/warehouse_fingerprint.py`` says what is left out and why).
 
 After an intended change of published numbers, regenerate the reference and say why in the
-commit: ``POLARS_MAX_THREADS=1 .venv/bin/python tests/warehouse_fingerprint.py
-tests/data/samples_fingerprint.json``.
+commit: ``.venv/bin/python tests/warehouse_fingerprint.py tests/data/samples_fingerprint.json``.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -24,12 +22,11 @@ REFERENCE = HERE / "data" / "samples_fingerprint.json"
 
 @pytest.fixture(scope="module")
 def fresh(tmp_path_factory) -> dict:
-    """The fingerprint of the samples processed by this checkout, in a child process: polars
-    on one thread there (it reads POLARS_MAX_THREADS once, when it loads)."""
+    """The fingerprint of the samples processed by this checkout, in a child process (which
+    puts polars on one thread and numba's cache in an empty folder before they load)."""
     out = tmp_path_factory.mktemp("fingerprint") / "fingerprint.json"
-    env = {**os.environ, "POLARS_MAX_THREADS": "1"}
     subprocess.run([sys.executable, str(HERE / "warehouse_fingerprint.py"), str(out)],
-                   check=True, env=env, cwd=HERE.parent, timeout=900)
+                   check=True, cwd=HERE.parent, timeout=1800)
     return json.loads(out.read_text())
 
 

@@ -9,9 +9,14 @@ function changes ``pipeline.provenance.code_sha256``, hence every key, not the r
 ``python tests/warehouse_fingerprint.py OUT.json`` processes the bundled samples (as
 ``trackstiff demo`` does, without Prefect) and writes their fingerprint;
 ``tests/test_warehouse_identity.py`` compares a fresh one with the committed
-``tests/data/samples_fingerprint.json``. Polars must run on one thread
-(``POLARS_MAX_THREADS=1``): its parallel float sums change the last bits of the ridden
-loads of ``dynamic_load`` from one run to the next (about 1e-15, relative).
+``tests/data/samples_fingerprint.json``.
+
+Two things change the last bits of published floats between runs of the same code, so the
+script fixes both before polars and numba load: polars runs on one thread
+(``POLARS_MAX_THREADS=1``: its parallel float sums move the ridden loads of ``dynamic_load``
+by about 1e-15, relative), and numba compiles every kernel afresh (``NUMBA_CACHE_DIR`` an
+empty folder: a fastmath kernel loaded from numba's on-disk cache gives loads a few ulp away
+from the same kernel compiled in the process, measured on this code).
 """
 
 from __future__ import annotations
@@ -23,8 +28,14 @@ import re
 import sys
 from pathlib import Path
 
-if __name__ == "__main__":  # before polars loads (see above)
-    os.environ.setdefault("POLARS_MAX_THREADS", "1")
+if __name__ == "__main__":  # before polars and numba load (see above)
+    import atexit
+    import shutil
+    import tempfile
+
+    os.environ["POLARS_MAX_THREADS"] = "1"
+    os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="fingerprint-numba-")
+    atexit.register(shutil.rmtree, os.environ["NUMBA_CACHE_DIR"], ignore_errors=True)
 
 import duckdb  # noqa: E402
 import polars as pl  # noqa: E402
