@@ -483,8 +483,9 @@ def test_the_generator_imports_nothing_it_tests():
     code = ("import sys, pipeline.synth, pipeline.synth.generate, pipeline.synth.loads, "
             "pipeline.synth.curving, pipeline.synth.noise, pipeline.synth.score; "
             "print([m for m in sys.modules if m.startswith(('pipeline.stiffness', "
-            "'pipeline.vehicle.integrate', 'pipeline.vehicle.laws', 'pipeline.effects', "
-            "'pipeline.chain', 'pipeline.lab'))])")
+            "'pipeline.vehicle.integrate', 'pipeline.vehicle.kernel', 'pipeline.vehicle.packing', "
+            "'pipeline.vehicle.stepsize', 'pipeline.vehicle.lowpass', 'pipeline.vehicle.laws', "
+            "'pipeline.effects', 'pipeline.chain', 'pipeline.steps', 'pipeline.lab'))])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "[]"

@@ -140,7 +140,7 @@ def _validation_channels(folder: SurveyFolder, work: Path, run, reference,
     from pipeline.lab.compare import Channel, sample_every
     from pipeline.simulate import Layout, track_meta
     from pipeline.vehicle import laws as wheel_laws
-    from pipeline.vehicle.integrate import lowpass_25hz
+    from pipeline.vehicle.lowpass import lowpass_25hz
     from pipeline.vehicle.model import WHEEL_NAMES, wheel_offsets_m
 
     prefix, sign, _, fit = run_fit(folder, work, run, reference)
@@ -229,7 +229,7 @@ def _main_load_channels(folder: SurveyFolder, work: Path, options: ChainOptions)
     from pipeline.lab.compare import Channel, sample_every
     from pipeline.simulate import Layout, track_meta
     from pipeline.vehicle import laws as wheel_laws
-    from pipeline.vehicle.integrate import lowpass_25hz_distance
+    from pipeline.vehicle.lowpass import lowpass_25hz_distance
 
     cols = ["s_axle_m", "speed_true_mps", "load_left_kN", "load_right_kN"]
     d = pl.read_parquet(work / "aligned" / "deflection.parquet", columns=cols)
@@ -241,7 +241,7 @@ def _main_load_channels(folder: SurveyFolder, work: Path, options: ChainOptions)
     vehicle = simulation_setup(folder, options)[0]
     # 0.05 m output: the unfiltered loads carry content to ~100 Hz that the log's samples fold
     ride = ride_spline(work, vehicle, wheel_laws.load_laws(track_path / "laws-measured"), x, v,
-                 lowpass=False, output_dx_m=0.05)
+                       lowpass=False, output_dx_m=0.05)
     if ride is None:
         return []
     spline, first, last = ride

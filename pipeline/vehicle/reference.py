@@ -4,7 +4,7 @@ This is the route other code is tested against (and the synthetic generator's so
 dynamic wheel loads): the exact equations of physics.md section 2, an adaptive high-order
 method (DOP853) and tight tolerances, no chunking, no fixed step. The right-hand side is
 ``model.rhs`` (numpy, ``rhs_impl="numpy"``) or, by default, its compiled twin
-``integrate.deriv_time`` (the same equations, checked equal to round-off in the tests, ~70x
+``kernel.deriv_time`` (the same equations, checked equal to round-off in the tests, ~70x
 cheaper a call). 2 km at 25 m/s takes about 25 s; use ``integrate.simulate`` for surveys.
 """
 
@@ -95,7 +95,7 @@ def simulate_reference(
     if rhs_impl == "numpy":
         fun, args = rhs, (model,)
     elif rhs_impl == "numba":
-        from pipeline.vehicle.integrate import Kernel  # the compiled twin of model.rhs
+        from pipeline.vehicle.packing import Kernel  # the compiled twin of model.rhs
 
         fun, args = Kernel(params, track, speed_mps, laws, x_start_m, x_end_m).deriv_time, ()
     else:
