@@ -24,7 +24,7 @@ from pathlib import Path
 OWNER_ENV = "TRACKSTIFF_OWNER_PID"
 
 
-def _environ(pid: int) -> dict[str, str]:
+def process_environ(pid: int) -> dict[str, str]:
     try:
         raw = Path(f"/proc/{pid}/environ").read_bytes()
     except OSError:
@@ -37,7 +37,7 @@ def _environ(pid: int) -> dict[str, str]:
     return out
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -59,11 +59,11 @@ def leftover_servers() -> list[int]:
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
             continue
-        env = _environ(int(entry.name))
+        env = process_environ(int(entry.name))
         owner = env.get(OWNER_ENV, "")
         if (env.get("PREFECT__SERVER_EPHEMERAL") == "1" and owner.isdigit()
                 and env.get("PREFECT_HOME", str(Path.home() / ".prefect")) == home
-                and int(owner) != os.getpid() and not _alive(int(owner))):
+                and int(owner) != os.getpid() and not alive(int(owner))):
             found.append(int(entry.name))
     return found
 

@@ -315,13 +315,13 @@ def curvature_per_m_from_yaw(yaw_rate_dps: np.ndarray, speed_mps: np.ndarray) ->
     return k
 
 
-def _resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
+def resample(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """Linear resampling of y(x) (x increasing) onto grid; NaNs in y are interpolated over."""
     ok = np.isfinite(y) & np.isfinite(x)
     return np.interp(grid, x[ok], y[ok], left=np.nan, right=np.nan)
 
 
-def _boxcar(y: np.ndarray, n: int) -> np.ndarray:
+def boxcar(y: np.ndarray, n: int) -> np.ndarray:
     """Centred moving average over n samples (n odd), same length, edges NaN."""
     if n <= 1:
         return y.copy()
@@ -340,7 +340,7 @@ Pieces = Iterable[tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass(frozen=True)
-class _Grid:
+class Grid:
     """The points of ``np.arange(start, stop, step)``, a slice at a time (numpy fills
     ``start + i * ((start + step) - start)`` from the third point on: the same here)."""
 
@@ -349,7 +349,7 @@ class _Grid:
     n: int
 
     @classmethod
-    def arange(cls, start: float, stop: float, step: float) -> _Grid:
+    def arange(cls, start: float, stop: float, step: float) -> Grid:
         return cls(float(start), float(step), max(int(np.ceil((stop - start) / step)), 0))
 
     def values(self, i0: int, i1: int) -> np.ndarray:
@@ -369,8 +369,8 @@ class _Grid:
         return k
 
 
-def _resample_pieces(pieces: Pieces, grid: _Grid) -> Iterator[np.ndarray]:
-    """:func:`_resample` of the concatenated pieces onto ``grid``, in consecutive slices.
+def resample_pieces(pieces: Pieces, grid: Grid) -> Iterator[np.ndarray]:
+    """:func:`resample` of the concatenated pieces onto ``grid``, in consecutive slices.
 
     Positions must ascend across the pieces. Each grid point is interpolated between the same
     two samples as over the whole arrays (the last sample of a piece is carried to the next).
@@ -392,8 +392,8 @@ def _resample_pieces(pieces: Pieces, grid: _Grid) -> Iterator[np.ndarray]:
         yield np.full(min(BLOCK_POINTS, grid.n - i), np.nan)
 
 
-def _boxcar_pieces(pieces: Iterable[np.ndarray], n: int) -> Iterator[np.ndarray]:
-    """:func:`_boxcar` of the concatenated pieces, in consecutive slices (same values: the
+def boxcar_pieces(pieces: Iterable[np.ndarray], n: int) -> Iterator[np.ndarray]:
+    """:func:`boxcar` of the concatenated pieces, in consecutive slices (same values: the
     running sum carries across pieces, numpy's cumsum being sequential)."""
     if n <= 1:
         yield from pieces
@@ -468,7 +468,7 @@ class OffsetResult:
         return "poor"
 
 
-def _xcorr_peak(a: np.ndarray, b: np.ndarray, max_lag: int) -> tuple[float, float, int]:
+def xcorr_peak(a: np.ndarray, b: np.ndarray, max_lag: int) -> tuple[float, float, int]:
     """Lag maximising |corr(a[i], b[i + max_lag + lag])| for |lag| <= max_lag.
 
     ``b`` is ``a``'s partner extended by ``max_lag`` samples on each side, so every lag has full
@@ -510,7 +510,7 @@ def _peak(cc: np.ndarray, ea: float, eb: np.ndarray, max_lag: int) -> tuple[floa
 
 
 class _Correlation:
-    """:func:`_xcorr_peak` of a (length N) against b (N + 2 max_lag) fed block by block.
+    """:func:`xcorr_peak` of a (length N) against b (N + 2 max_lag) fed block by block.
 
     Keeps the raw correlation sum_i a[i] b[i + k] and the sums of a, a^2, b, b^2; centring
     (subtracting each array's mean) is applied at the end through the sums, which is the same
@@ -617,12 +617,12 @@ def geometry_offset_pieces(
         return None  # too little overlap to correlate (and none at all: no offset is 0)
     if window_m is None:
         window_m = float(np.clip((hi - lo) / 3.0, 1000.0, 4000.0))
-    grid = _Grid.arange(lo, hi, grid_m)
-    geo_grid = _Grid.arange(lo - max_offset_m, hi + max_offset_m, grid_m)
+    grid = Grid.arange(lo, hi, grid_m)
+    geo_grid = Grid.arange(lo - max_offset_m, hi + max_offset_m, grid_m)
     n_box = int(round(truck_centres_m / grid_m)) | 1
-    car_k = _Stream(_resample_pieces(car, grid))
-    geo_k = _Stream(_boxcar_pieces((np.nan_to_num(v) for v in _resample_pieces(geo, geo_grid)),
-                                   n_box))
+    car_k = _Stream(resample_pieces(car, grid))
+    geo_k = _Stream(boxcar_pieces((np.nan_to_num(v) for v in resample_pieces(geo, geo_grid)),
+                                  n_box))
     pad = int(round(max_offset_m / grid_m))
     n_win = int(window_m / grid_m)
     whole = _Correlation(pad)
@@ -638,7 +638,7 @@ def geometry_offset_pieces(
             c = car[start : start + n_win]
             if np.nanstd(c) == 0 or np.sum(np.abs(np.nan_to_num(c)) > 1e-4) < n_win // 20:
                 continue  # a window without curves carries no offset information
-            lag_w, corr_w, _ = _xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
+            lag_w, corr_w, _ = xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
             if corr_w > 0.8:
                 offsets.append(lag_w * grid_m)
         car_k.take(len(car))

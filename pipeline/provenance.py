@@ -15,7 +15,7 @@ from pathlib import Path
 import schemas
 
 # the library and the table schemas its ingest validates against
-_SOURCES = (Path(__file__).resolve().parent, Path(schemas.__file__).resolve().parent)
+SOURCES = (Path(__file__).resolve().parent, Path(schemas.__file__).resolve().parent)
 _SUFFIXES = (".py", ".toml")  # the code and the tables shipped with it (thresholds.toml)
 
 
@@ -25,7 +25,7 @@ def code_sha256() -> str:
     relative to the package and their bytes, in sorted order. Computed once per process (~1 MB,
     milliseconds)."""
     h = hashlib.sha256()
-    for root in _SOURCES:
+    for root in SOURCES:
         h.update(root.name.encode() + b"\0")
         for path in sorted(p for p in root.rglob("*") if p.suffix in _SUFFIXES
                            and "__pycache__" not in p.parts):

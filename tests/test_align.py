@@ -151,18 +151,18 @@ def _whole_array_offset(s_body, kappa, geo_s, geo_k, *, truck_centres_m, window_
     hi = min(np.nanmax(s_body), np.nanmax(geo_s) + max_offset_m)
     grid = np.arange(lo, hi, grid_m)
     order, g_order = np.argsort(s_body), np.argsort(geo_s)
-    car = align._resample(s_body[order], kappa[order], grid)
-    geo = align._resample(geo_s[g_order], geo_k[g_order],
-                          np.arange(lo - max_offset_m, hi + max_offset_m, grid_m))
-    geo = align._boxcar(np.nan_to_num(geo), int(round(truck_centres_m / grid_m)) | 1)
+    car = align.resample(s_body[order], kappa[order], grid)
+    geo = align.resample(geo_s[g_order], geo_k[g_order],
+                         np.arange(lo - max_offset_m, hi + max_offset_m, grid_m))
+    geo = align.boxcar(np.nan_to_num(geo), int(round(truck_centres_m / grid_m)) | 1)
     pad = int(round(max_offset_m / grid_m))
-    lag, corr, sign = align._xcorr_peak(car, geo[: len(car) + 2 * pad], pad)
+    lag, corr, sign = align.xcorr_peak(car, geo[: len(car) + 2 * pad], pad)
     offsets, n_win = [], int(window_m / grid_m)
     for start in range(0, len(car) - n_win + 1, n_win):
         c = car[start : start + n_win]
         if np.nanstd(c) == 0 or np.sum(np.abs(np.nan_to_num(c)) > 1e-4) < n_win // 20:
             continue
-        lag_w, corr_w, _ = align._xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
+        lag_w, corr_w, _ = align.xcorr_peak(c, geo[start : start + n_win + 2 * pad], pad)
         if corr_w > 0.8:
             offsets.append(lag_w * grid_m)
     return lag * grid_m, corr, sign, float(np.std(offsets)) if len(offsets) > 1 else None
@@ -223,7 +223,7 @@ def test_grid_and_resampling_pieces_equal_whole_arrays_exactly():
     values must be bit for bit those of numpy over whole arrays (not just close)."""
     rng = np.random.default_rng(4)
     lo = rng.uniform(0, 2e6)
-    grid = align._Grid.arange(lo, lo + 2500.3, 0.25)
+    grid = align.Grid.arange(lo, lo + 2500.3, 0.25)
     whole = np.arange(lo, lo + 2500.3, 0.25)
     assert grid.n == len(whole)
     np.testing.assert_array_equal(np.concatenate([grid.values(0, 1), grid.values(1, 4000),
@@ -232,13 +232,13 @@ def test_grid_and_resampling_pieces_equal_whole_arrays_exactly():
     x = np.sort(rng.uniform(lo - 30, lo + 2600, 7000))
     y = rng.normal(size=len(x))
     y[rng.random(len(x)) < 0.05] = np.nan
-    parts = list(align._resample_pieces(_pieces(rng, x, y, 11), grid))
-    np.testing.assert_array_equal(np.concatenate(parts), align._resample(x, y, whole))
+    parts = list(align.resample_pieces(_pieces(rng, x, y, 11), grid))
+    np.testing.assert_array_equal(np.concatenate(parts), align.resample(x, y, whole))
     vals = np.nan_to_num(np.concatenate(parts))
     for n in (1, 49, 20001):  # 20001: longer than the run, all NaN as before
         cut = np.split(vals, np.sort(rng.choice(np.arange(1, len(vals)), 6, replace=False)))
-        np.testing.assert_array_equal(np.concatenate(list(align._boxcar_pieces(cut, n))),
-                                      align._boxcar(vals, n))
+        np.testing.assert_array_equal(np.concatenate(list(align.boxcar_pieces(cut, n))),
+                                      align.boxcar(vals, n))
 
 
 def test_profile_spline_keeps_short_waves_and_bridges_gaps_straight():

@@ -130,18 +130,18 @@ def test_warnings_are_one_line_and_prefect_is_quiet_unless_verbose(monkeypatch, 
 
     from trackstiff import cli
 
-    cli._one_line_warning(UserWarning("x/extra.txt: not part of the survey format, ignored"),
-                          UserWarning, "pipeline/survey.py", 258)
+    cli.one_line_warning(UserWarning("x/extra.txt: not part of the survey format, ignored"),
+                         UserWarning, "pipeline/survey.py", 258)
     assert capsys.readouterr().err == (
         "trackstiff: warning: x/extra.txt: not part of the survey format, ignored\n")
     monkeypatch.setenv("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "")  # restored after the test
     monkeypatch.delenv("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL")
-    cli._quiet_prefect(verbose=True)
+    cli.quiet_prefect(verbose=True)
     assert "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL" not in os.environ
-    cli._quiet_prefect(verbose=False)
+    cli.quiet_prefect(verbose=False)
     assert os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] == "CRITICAL"
     monkeypatch.setenv("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "DEBUG")
-    cli._quiet_prefect(verbose=False)  # an explicit value wins
+    cli.quiet_prefect(verbose=False)  # an explicit value wins
     assert os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] == "DEBUG"
     subs = _subparsers(build_parser())
     assert "--verbose" in subs["run"].format_help()

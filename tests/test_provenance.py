@@ -9,7 +9,7 @@ from pipeline.steps import options as step_options
 
 
 def _digest_of(pkg, monkeypatch) -> str:
-    monkeypatch.setattr(provenance, "_SOURCES", (pkg,))
+    monkeypatch.setattr(provenance, "SOURCES", (pkg,))
     provenance.code_sha256.cache_clear()
     try:
         return provenance.code_sha256()
@@ -19,7 +19,7 @@ def _digest_of(pkg, monkeypatch) -> str:
 
 def test_code_digest_follows_the_source_and_nothing_else(tmp_path, monkeypatch):
     pkg = tmp_path / "pipeline"
-    shutil.copytree(provenance._SOURCES[0], pkg,
+    shutil.copytree(provenance.SOURCES[0], pkg,
                     ignore=shutil.ignore_patterns("__pycache__", "synth", "report"))
     first = _digest_of(pkg, monkeypatch)
     assert _digest_of(pkg, monkeypatch) == first  # the same code: the same key

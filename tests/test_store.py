@@ -353,7 +353,7 @@ def test_changed_table_builder_never_serves_the_cached_table(tmp_path, monkeypat
     assert CubicInversion(1.3e7, 1.22, 1.78, **small).fit().from_cache_
 
     def curve_key():
-        return laws._curve_key(laws.cubic.CubicLaw(5.0), 1.3e7, 1.78, (1, 200), 12, 300, 5, 16)
+        return laws.curve_key(laws.cubic.CubicLaw(5.0), 1.3e7, 1.78, (1, 200), 12, 300, 5, 16)
 
     before = curve_key()
     monkeypatch.setattr(provenance, "code_sha256", lambda: "another builder")

@@ -82,7 +82,7 @@ def _start_run(tmp_path: Path) -> tuple[subprocess.Popen, int]:
     while time.monotonic() < deadline:
         for entry in Path("/proc").iterdir():
             if entry.name.isdigit():
-                e = cleanup._environ(int(entry.name))
+                e = cleanup.process_environ(int(entry.name))
                 if (e.get(cleanup.OWNER_ENV) == str(proc.pid)
                         and e.get("PREFECT__SERVER_EPHEMERAL") == "1"):
                     return proc, int(entry.name)
@@ -96,7 +96,7 @@ def _start_run(tmp_path: Path) -> tuple[subprocess.Popen, int]:
 def _gone(pid: int, seconds: float) -> bool:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
-        if not cleanup._alive(pid) or Path(f"/proc/{pid}/status").read_text().find(
+        if not cleanup.alive(pid) or Path(f"/proc/{pid}/status").read_text().find(
                 "State:\tZ") >= 0:
             return True
         time.sleep(0.2)
@@ -116,7 +116,7 @@ def test_kill_9_leftovers_are_reaped_at_the_next_start(tmp_path, monkeypatch):
     proc, server = _start_run(tmp_path)
     proc.kill()
     proc.wait(30)
-    assert cleanup._alive(server)  # kill -9 skips every cleanup: the server is left running
+    assert cleanup.alive(server)  # kill -9 skips every cleanup: the server is left running
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     assert cleanup.leftover_servers() == [server]
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "another-home"))

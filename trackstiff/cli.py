@@ -40,7 +40,7 @@ def _warehouse_arg(p: argparse.ArgumentParser) -> None:
                    help="warehouse folder (default $TRACKSTIFF_WAREHOUSE, else ./warehouse)")
 
 
-def _quiet_prefect(verbose: bool) -> None:
+def quiet_prefect(verbose: bool) -> None:
     """Prefect's console log lines off, unless ``verbose`` (its log on a server is kept whole;
     trackstiff prints each outcome in its own line). Set before Prefect loads; an explicit
     environment value wins."""
@@ -48,7 +48,7 @@ def _quiet_prefect(verbose: bool) -> None:
         os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
 
 
-def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+def one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """A warning as ``trackstiff: warning: MESSAGE`` (no source path, no code line)."""
     print(f"trackstiff: warning: {message}", file=file or sys.stderr, flush=True)
 
@@ -455,9 +455,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     warnings.simplefilter("ignore", ResourceWarning)
     warnings.simplefilter("once", UserWarning)  # a survey's warning once, not once per step
-    warnings.showwarning = _one_line_warning
+    warnings.showwarning = one_line_warning
     if args.func is not cmd_serve:
-        _quiet_prefect(getattr(args, "verbose", False))
+        quiet_prefect(getattr(args, "verbose", False))
     if args.command in FLOW_COMMANDS:
         from flows.cleanup import guard
 

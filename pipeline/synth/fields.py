@@ -105,15 +105,15 @@ def base_log_u(rng: np.random.Generator, grid: Grid, p: dict) -> np.ndarray:
 # ------------------------------------------------------------------ placement
 
 
-def _count(rng: np.random.Generator, per_10km: tuple[float, float], km: float,
-           minimum: int = 1) -> int:
+def feature_count(rng: np.random.Generator, per_10km: tuple[float, float], km: float,
+                  minimum: int = 1) -> int:
     """Stochastically rounded count for ``km`` at a rate drawn from ``per_10km``."""
     mean = rng.uniform(*per_10km) * km / 10.0
     return max(minimum, int(np.floor(mean + rng.uniform())))
 
 
-def _place(rng: np.random.Generator, extent_m: float, taken: list[tuple[float, float]],
-           lo_m: float, hi_m: float, gap_m: float, tries: int = 400) -> float | None:
+def place_feature(rng: np.random.Generator, extent_m: float, taken: list[tuple[float, float]],
+                  lo_m: float, hi_m: float, gap_m: float, tries: int = 400) -> float | None:
     """Start of a free interval of ``extent_m`` in ``[lo_m, hi_m]``, ``gap_m`` from others."""
     if hi_m - lo_m < extent_m:
         return None
@@ -144,7 +144,7 @@ def draw_features(rng: np.random.Generator, length_m: float) -> list[Feature]:
     out: list[Feature] = []
 
     def put(extent: float, gap: float = 30.0) -> float | None:
-        s = _place(rng, extent, taken, lo, hi, gap)
+        s = place_feature(rng, extent, taken, lo, hi, gap)
         if s is not None:
             taken.append((s, s + extent))
         return s
@@ -166,7 +166,7 @@ def draw_features(rng: np.random.Generator, length_m: float) -> list[Feature]:
                 "dips": [_dip(rng, d0 - 0.5 * app[0]), _dip(rng, d0 + deck + 0.5 * app[1])],
             },
             approach_start_m=a0, approach_end_m=d0 + deck + app[1]))
-    n_soft = _count(rng, (2.0, 4.0), km)
+    n_soft = feature_count(rng, (2.0, 4.0), km)
     for i in range(n_soft):
         length = rng.uniform(110.0, 150.0) if i == 0 else rng.uniform(30.0, 150.0)
         u_min = rng.uniform(8.0, 10.0) if i == 0 else rng.uniform(8.0, 13.0)
@@ -178,7 +178,7 @@ def draw_features(rng: np.random.Generator, length_m: float) -> list[Feature]:
                            params={"u_min_MPa": _lr(rng, u_min, 0.08),
                                    "taper_fraction": float(taper), "texture": 0.25},
                            in_features_csv=False))
-    for i in range(_count(rng, (2.0, 4.0), km)):
+    for i in range(feature_count(rng, (2.0, 4.0), km)):
         panel = rng.uniform(10.0, 25.0)
         app = [rng.uniform(5.0, 15.0), rng.uniform(5.0, 15.0)]
         s = put(panel + app[0] + app[1])
@@ -198,7 +198,7 @@ def draw_features(rng: np.random.Generator, length_m: float) -> list[Feature]:
                 "dips": [_dip(rng, p0 - 0.5 * app[0]), _dip(rng, p0 + panel + 0.5 * app[1])],
             },
             approach_start_m=s, approach_end_m=p0 + panel + app[1]))
-    for i in range(_count(rng, (3.0, 5.0), km)):
+    for i in range(feature_count(rng, (3.0, 5.0), km)):
         length = rng.uniform(20.0, 40.0)
         s = put(length)
         if s is None:
@@ -230,13 +230,13 @@ def draw_voids(rng: np.random.Generator, length_m: float, features: list[Feature
     """
     km = length_m / 1000.0
     taken = [f.outer for f in features]
-    n = int(params["count"]) if "count" in params else _count(rng, (3.0, 10.0), km, 2)
+    n = int(params["count"]) if "count" in params else feature_count(rng, (3.0, 10.0), km, 2)
     out = []
     for i in range(n):
         length = float(params.get("length_m", rng.uniform(2.0, 8.0)))
         g = [float(params["g"])] * 2 if "g" in params else \
             [float(rng.uniform(0.5, 3.0)), float(rng.uniform(0.5, 3.0))]
-        s = _place(rng, length, taken, LEAD_IN_M, length_m - END_GUARD_M, 15.0)
+        s = place_feature(rng, length, taken, LEAD_IN_M, length_m - END_GUARD_M, 15.0)
         if s is None:
             continue
         taken.append((s, s + length))

@@ -21,7 +21,15 @@ from __future__ import annotations
 import numpy as np
 from scipy.fft import next_fast_len
 
-from pipeline.synth.fields import DX_M, END_GUARD_M, LEAD_IN_M, Feature, Grid, _count, _place
+from pipeline.synth.fields import (
+    DX_M,
+    END_GUARD_M,
+    LEAD_IN_M,
+    Feature,
+    Grid,
+    feature_count,
+    place_feature,
+)
 
 PSD_K = 0.25
 OMEGA_C_RAD_PER_M = 0.8246
@@ -104,11 +112,11 @@ def draw_curves(rng: np.random.Generator, length_m: float) -> list[Feature]:
     km = length_m / 1000.0
     taken: list[tuple[float, float]] = []
     out = []
-    for _ in range(_count(rng, (3.0, 7.0), km)):
+    for _ in range(feature_count(rng, (3.0, 7.0), km)):
         spiral, body = rng.uniform(30.0, 100.0), rng.uniform(80.0, 600.0)
         deg = rng.uniform(0.5, 4.0) * rng.choice([-1.0, 1.0])
         extent = 2 * spiral + body
-        s = _place(rng, extent, taken, LEAD_IN_M, length_m - END_GUARD_M, 60.0)
+        s = place_feature(rng, extent, taken, LEAD_IN_M, length_m - END_GUARD_M, 60.0)
         if s is None:
             continue
         taken.append((s, s + extent))

@@ -116,8 +116,8 @@ def _KE_lin(u_MPa, EI_Nm2: float, axle_spacing_m: float) -> np.ndarray:
     return winkler.two_wheel(u_MPa, 1.0, EI_Nm2, 1.0, axle_spacing_m)[2]
 
 
-def _curve_key(law: cubic.FoundationLaw, EI: float, a: float, u_range, n_u, P_max, n_P,
-               n_eta) -> str:  # fmt: skip
+def curve_key(law: cubic.FoundationLaw, EI: float, a: float, u_range, n_u, P_max, n_P,
+              n_eta) -> str:  # fmt: skip
     spec = {
         "version": CURVE_VERSION, "foundation": law.key, "EI_Nm2": float(EI),
         "axle_spacing_m": float(a), "u_MPa": [float(v) for v in u_range], "n_u": int(n_u),
@@ -186,7 +186,7 @@ def wheel_curve(
 def _wheel_curve(law, EI, a, u_range, n_u, P_max, n_P, n_eta, use_cache) -> WheelCurve:
     from pipeline.stiffness.invert import cache_dir, save_table
 
-    key = _curve_key(law, EI, a, u_range, n_u, P_max, n_P, n_eta)
+    key = curve_key(law, EI, a, u_range, n_u, P_max, n_P, n_eta)
     path = cache_dir() / f"wheelcurve-{key}.npz"
     ln_u0 = math.log(u_range[0])
     dln_u = (math.log(u_range[1]) - ln_u0) / (n_u - 1)
@@ -319,12 +319,12 @@ def laws_for_effects(
     """Track and wheel spring laws of the simulation effects ``cubic_foundation`` and ``void``.
 
     ``effects``: ``pipeline.effects`` instances (others are ignored: their simulation
-    parameters are in ``base_laws``, e.g. from ``chain.simulation_setup``). ``u_*_MPa``: the
-    inverted modulus ``u1`` per rail on the track's grid (``u_on_grid``), needed for the cubic
-    law only; scalars (the constant case's median) broadcast. ``trackstiff``: the survey's
-    optional ``[trackstiff]`` table (``SurveyConfig.trackstiff``): a void effect without
-    intervals of its own takes ``[trackstiff.void] intervals`` from it. Neither effect on, or
-    both at their baseline: ``(track, base_laws)`` unchanged.
+    parameters are in ``base_laws``, e.g. from ``steps.simulate.simulation_setup``).
+    ``u_*_MPa``: the inverted modulus ``u1`` per rail on the track's grid (``u_on_grid``),
+    needed for the cubic law only; scalars (the constant case's median) broadcast.
+    ``trackstiff``: the survey's optional ``[trackstiff]`` table (``SurveyConfig.trackstiff``):
+    a void effect without intervals of its own takes ``[trackstiff.void] intervals`` from it.
+    Neither effect on, or both at their baseline: ``(track, base_laws)`` unchanged.
     """
     laws, out_track = base_laws, track
     wanted = {}
