@@ -19,7 +19,7 @@ class DynamicLoad(Effect):
     """``P`` is the measuring wheel's actual load, not the nominal one: the logged
     ``load_*_kN`` where the log has them, else the deflection car ridden over the current
     stiffness estimate, iterated to a fixed point (physics.md section 3; the chain's invert
-    step rides, ``pipeline.chain.ridden_main_loads``, and hands the loads over in
+    step rides, ``pipeline.steps.ride.ridden_main_loads``, and hands the loads over in
     ``ctx.ridden_wheel_load_kN``). ``iterations``: rides at most (0: the nominal load)."""
 
     name = "dynamic_load"

@@ -11,7 +11,7 @@ The integration state (``rhs``) is ``[q (19), q' (19), x_m]``: displacements, ve
 track position of axle 1, which makes speed as a function of position a plain ODE ``x' = v(x)``.
 
 The wheel/rail contact force is a *law* chosen by name (``CONTACT_LAWS``), written twice, once
-vectorised for numpy (``contact_force``) and once scalar for numba (``integrate.py``), checked
+vectorised for numpy (``contact_force``) and once scalar for numba (``kernel.py``), checked
 against each other in the tests. Its shape is ``Q = max(0, S(y) + c_t(KE) * y')`` with ``S`` the
 spring part of the law and ``c_t(KE) = c_t0 * (KE / KE_0)**n`` (physics.md ``track_damping``).
 """

@@ -83,7 +83,7 @@ def simulate_reference(
     ``initial_state`` (39,) overrides the static start (tests).
     ``rhs_impl``: ``"numpy"`` integrates ``model.rhs`` itself (~140 us a call); ``"numba"``
     (default, ~30x cheaper) integrates the compiled twin of the same equations
-    (``integrate.deriv_time``), which the tests check equal to ``model.rhs`` to round-off.
+    (``kernel.deriv_time``), which the tests check equal to ``model.rhs`` to round-off.
     Returns ``x_m`` (n,) axle-1 positions, ``t_s`` (n,), ``Q_N`` (8, n) wheel loads in
     ``WHEEL_NAMES`` order, ``q`` (19, n) and ``qd`` (19, n) state history, ``speed_mps`` (n,),
     ``nfev`` and ``wall_s``.
