@@ -8,8 +8,8 @@ from typing import TYPE_CHECKING
 
 import polars as pl
 
-from pipeline.anomalies.reading import SERIES, at_flagged, scalar_or_array
-from pipeline.anomalies.stretches import KEYS, merge_runs, runs_frame, segment_runs, stretches
+from pipeline.anomalies.reading import SERIES, at_flagged, history_runs
+from pipeline.anomalies.stretches import KEYS, merge_runs, stretches
 from pipeline.anomalies.thresholds import Threshold, entry
 
 if TYPE_CHECKING:
@@ -47,15 +47,13 @@ def detect(measured: dict[tuple, dict], constant: dict[tuple, dict], th: Thresho
     """Stretches from the load histories (``reading.load_histories``, by history without the
     case), with numpy per wheel."""
     d = th.high_dynamic_load
-    high = []
-    for key, x in sorted((measured or constant).items()):
-        s, q, qs = x["s_m"], x["Q_kN"], scalar_or_array(x["Q_static_kN"])
-        ids = {"survey_id": key[0], "line_id": key[1], "rail": x["rail"]}
+
+    def judge(q, qs):
         limit = qs + d.increment.value
         flag = q >= limit
-        high.append(runs_frame(ids, segment_runs(s, flag, q[flag] - at_flagged(qs, flag),
-                                                 q[flag], at_flagged(limit, flag))))
-    return merge_runs(pl.concat(high), d.merge_gap.value)
+        return flag, q[flag] - at_flagged(qs, flag), limit
+
+    return merge_runs(history_runs(measured or constant, judge), d.merge_gap.value)
 
 
 def detect_polars(measured: pl.DataFrame, constant: pl.DataFrame, th: Thresholds

@@ -12,7 +12,7 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
-from pipeline.anomalies.stretches import KEYS
+from pipeline.anomalies.stretches import KEYS, runs_frame, segment_runs
 from pipeline.survey import M_PER_MI
 
 CHUNK_ROWS = 250_000  # rows per slice read: what the fast routes hold, whatever the length
@@ -352,3 +352,19 @@ def _put(dst: np.ndarray, at: int, src: list[np.ndarray], rows: np.ndarray) -> i
             d[j:j + b - a] = s[a:b]
             j += b - a
     return at + n
+
+
+def history_runs(histories: dict[tuple, dict], judge, *, min_length_m: float = 0.0
+                 ) -> pl.DataFrame:
+    """Runs of every load history (``load_histories``, keyed without the case) where
+    ``judge(Q_kN, Q_static_kN) -> (flag, badness at the flagged rows, limit)`` flags it, as
+    the rows ``merge_runs`` takes; the value is the flagged load (kN), the threshold its
+    limit. Runs shorter than ``min_length_m`` (m) are dropped."""
+    frames = []
+    for key, x in sorted(histories.items()):
+        s, q, qs = x["s_m"], x["Q_kN"], scalar_or_array(x["Q_static_kN"])
+        flag, badness, limit = judge(q, qs)
+        runs = segment_runs(s, flag, badness, q[flag], at_flagged(limit, flag))
+        frames.append(runs_frame({"survey_id": key[0], "line_id": key[1], "rail": x["rail"]},
+                                 runs, min_length_m=min_length_m))
+    return pl.concat(frames)

@@ -8,8 +8,8 @@ from typing import TYPE_CHECKING
 
 import polars as pl
 
-from pipeline.anomalies.reading import SERIES, at_flagged, scalar_or_array
-from pipeline.anomalies.stretches import KEYS, merge_runs, runs_frame, segment_runs, stretches
+from pipeline.anomalies.reading import SERIES, at_flagged, history_runs
+from pipeline.anomalies.stretches import KEYS, merge_runs, stretches
 from pipeline.anomalies.thresholds import Threshold, entry
 
 if TYPE_CHECKING:
@@ -48,16 +48,14 @@ def detect(measured: dict[tuple, dict], constant: dict[tuple, dict], th: Thresho
     """Stretches from the load histories (``reading.load_histories``, by history without the
     case), with numpy per wheel; runs shorter than ``min_length`` dropped."""
     u = th.wheel_unloading
-    unload = []
-    for key, x in sorted((measured or constant).items()):
-        s, q, qs = x["s_m"], x["Q_kN"], scalar_or_array(x["Q_static_kN"])
-        ids = {"survey_id": key[0], "line_id": key[1], "rail": x["rail"]}
+
+    def judge(q, qs):
         limit = u.ratio_max.value * qs
         flag = q <= limit
-        unload.append(runs_frame(ids, segment_runs(s, flag, -q[flag] / at_flagged(qs, flag),
-                                                   q[flag], at_flagged(limit, flag)),
-                                 min_length_m=u.min_length.value))
-    return merge_runs(pl.concat(unload), u.merge_gap.value)
+        return flag, -q[flag] / at_flagged(qs, flag), limit
+
+    return merge_runs(history_runs(measured or constant, judge,
+                                   min_length_m=u.min_length.value), u.merge_gap.value)
 
 
 def detect_polars(measured: pl.DataFrame, constant: pl.DataFrame, th: Thresholds
