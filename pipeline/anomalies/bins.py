@@ -18,6 +18,7 @@ U_SOFT_MPA = 1.0
 
 
 def is_binned(columns: list[str]) -> bool:
+    """Whether a stiffness frame with ``columns`` is a STIFFNESS_10M one (10 m bins)."""
     return "milepost_start" in columns
 
 

@@ -63,6 +63,9 @@ def detect_polars(bins: pl.DataFrame, samples: pl.DataFrame, th: Thresholds) -> 
 
 
 def soft_track_stretches(bins: pl.DataFrame, th: Thresholds) -> pl.DataFrame:
+    """Runs of ``window`` m means of u (MPa, over the complete 10 m grid ``bins``, with at
+    least ``min_coverage`` of the window's bins) at most ``u_max``, each flagged centre
+    standing for its window; kept inside the measured bins."""
     c = th.soft_track
     n = max(1, int(round(c.window.value / BIN_M)))
     min_n = max(1, int(np.ceil(c.min_coverage.value * n)))

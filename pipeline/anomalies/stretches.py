@@ -27,6 +27,7 @@ KEYS = ["survey_id", "line_id"]
 
 
 def empty() -> pl.DataFrame:
+    """No anomaly rows, in the view's columns and types."""
     return pl.DataFrame(schema=wh.ANOMALIES.polars_schema())
 
 

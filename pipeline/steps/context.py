@@ -37,10 +37,6 @@ class StepContext:
         return dataclasses.replace(self, work=Path(work_dir), options=options)
 
     @property
-    def survey_dir(self) -> Path:
-        return self.folder.root
-
-    @property
     def cfg(self) -> SurveyConfig:
         """The survey's ``survey.toml``."""
         return self.folder.config
