@@ -5,10 +5,11 @@ from __future__ import annotations
 import shutil
 
 from pipeline import chain, provenance
+from pipeline.steps import options as step_options
 
 
 def _digest_of(pkg, monkeypatch) -> str:
-    monkeypatch.setattr(provenance, "_SOURCES", (pkg,))
+    monkeypatch.setattr(provenance, "SOURCES", (pkg,))
     provenance.code_sha256.cache_clear()
     try:
         return provenance.code_sha256()
@@ -18,7 +19,7 @@ def _digest_of(pkg, monkeypatch) -> str:
 
 def test_code_digest_follows_the_source_and_nothing_else(tmp_path, monkeypatch):
     pkg = tmp_path / "pipeline"
-    shutil.copytree(provenance._SOURCES[0], pkg,
+    shutil.copytree(provenance.SOURCES[0], pkg,
                     ignore=shutil.ignore_patterns("__pycache__", "synth", "report"))
     first = _digest_of(pkg, monkeypatch)
     assert _digest_of(pkg, monkeypatch) == first  # the same code: the same key
@@ -38,5 +39,5 @@ def test_processing_key_changes_with_the_code(monkeypatch):
     options = chain.ChainOptions()
     key = chain.processing_key("0" * 64, options)
     assert chain.processing_key("0" * 64, options) == key
-    monkeypatch.setattr(chain, "code_sha256", lambda: "another library")
+    monkeypatch.setattr(step_options, "code_sha256", lambda: "another library")
     assert chain.processing_key("0" * 64, options) != key

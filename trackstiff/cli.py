@@ -41,7 +41,7 @@ def _warehouse_arg(p: argparse.ArgumentParser) -> None:
                    help="warehouse folder (default $TRACKSTIFF_WAREHOUSE, else ./warehouse)")
 
 
-def _quiet_prefect(verbose: bool) -> None:
+def quiet_prefect(verbose: bool) -> None:
     """Prefect's console log lines off, unless ``verbose`` (its log on a server is kept whole;
     trackstiff prints each outcome in its own line). Set before Prefect loads; an explicit
     environment value wins."""
@@ -49,7 +49,7 @@ def _quiet_prefect(verbose: bool) -> None:
         os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
 
 
-def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+def one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """A warning as ``trackstiff: warning: MESSAGE`` (no source path, no code line)."""
     print(f"trackstiff: warning: {message}", file=file or sys.stderr, flush=True)
 
@@ -86,7 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _process_inbox(inbox: Path, warehouse: Path, inversion: str, effects: list[str],
                    scrub_gb: float | None = None) -> int:
     from flows.nightly import nightly_flow, scan_inbox
-    from pipeline.chain import ChainOptions
+    from pipeline.steps import ChainOptions
     from pipeline.warehouse import ensure_catalogue
 
     t0 = time.perf_counter()
@@ -462,9 +462,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     warnings.simplefilter("ignore", ResourceWarning)
     warnings.simplefilter("once", UserWarning)  # a survey's warning once, not once per step
-    warnings.showwarning = _one_line_warning
+    warnings.showwarning = one_line_warning
     if args.func is not cmd_serve:
-        _quiet_prefect(getattr(args, "verbose", False))
+        quiet_prefect(getattr(args, "verbose", False))
     if args.command in FLOW_COMMANDS:
         from flows.cleanup import guard
 

@@ -82,7 +82,7 @@ def published_unchanged(folder, warehouse: Path, inversion: str, effects: list[s
     """The processing key of the survey ``folder`` if it is published in ``warehouse`` with
     this content, these options and this code, else None (the flow's own test, made here
     without Prefect: work that needs no flow starts none)."""
-    from pipeline.chain import ChainOptions, processing_key
+    from pipeline.steps.options import ChainOptions, processing_key
     from pipeline.survey import content_sha256
     from pipeline.warehouse import published_key
 
