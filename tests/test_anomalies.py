@@ -198,6 +198,37 @@ def test_soft_track_per_rail_threshold_and_coverage(th):
     assert soft.height == 0
 
 
+def test_short_soft_spot_is_relative_to_the_track_around_it(th):
+    """On 60 MPa track (400 m context): a 40 m spot at 12 MPa (ratio 0.2, high) on the left
+    rail is flagged over the union of the 20 m windows at or under the ratio (bins 100-103 at
+    12 MPa: only the windows wholly inside, centres 1010-1030 m, so exactly 1000-1040 m; a
+    window half on the spot averages 36 MPa, 0.6), with the ratio as its value; a 40 m spot at 30 MPa (0.5) on the right is not; a 200 m stretch at 12 MPa
+    is a formation's, left to soft_track (max_length 100 m); and the same 40 m spot on stiff
+    track (120 MPa around, 24 MPa in it: soft_track's 14 MPa never reached) is found, which
+    the absolute rule cannot do."""
+    u_l, u_r = np.full(300, 60.0), np.full(300, 60.0)
+    u_l[100:104] = 12.0
+    u_r[100:104] = 30.0
+    u_l[200:220] = 12.0
+    out = stiffness_anomalies(_bins(u_l, u_r), None, th, model_run_id="r")
+    spot = out.filter(pl.col("kind") == "short_soft_spot")
+    assert spot.height == 1, spot
+    row = spot.row(0, named=True)
+    assert row["rail"] == "L" and row["severity"] == "high" and row["unit"] == "u/u_local"
+    assert _m(row["milepost_start"]) == pytest.approx(1000.0, abs=1e-6)
+    assert _m(row["milepost_end"]) == pytest.approx(1040.0, abs=1e-6)
+    assert row["value"] == pytest.approx(0.2) and row["threshold"] == 0.4
+    assert wh.ANOMALIES.conform(out).equals(out)
+    stiff = np.full(300, 120.0)
+    stiff[100:104] = 24.0
+    out = stiffness_anomalies(_bins(stiff), None, th, model_run_id="r")
+    assert out.filter(pl.col("kind") == "soft_track").height == 0
+    assert out.filter(pl.col("kind") == "short_soft_spot")["rail"].to_list() == ["both"]
+    # the reference route gives the same rows
+    ref = stiffness_anomalies_polars(_bins(stiff), None, th, model_run_id="r")
+    assert ref.filter(pl.col("kind") == "short_soft_spot").height == 1
+
+
 # ------------------------------------------------------------------------------ transitions
 
 
@@ -544,7 +575,7 @@ def test_fast_stiffness_route_equals_the_polars_route(th, tmp_path, monkeypatch)
     st = _busy_stiffness(rng)
     feats = _features([("switch", "SW-1", 1000.0, 1030.0)])
     old = stiffness_anomalies_polars(st, feats, th, model_run_id="inv-1")
-    assert set(old["kind"]) == {"soft_track", "stiffness_transition"}
+    assert {"soft_track", "stiffness_transition"} <= set(old["kind"])
     assert old.filter(pl.col("kind") == "stiffness_transition").height >= 10
     _same_rows(stiffness_anomalies(st, feats, th, model_run_id="inv-1"), old)
     # streamed from parquet in slices much shorter than a rail: windows, the median spacing

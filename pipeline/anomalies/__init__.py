@@ -1,9 +1,11 @@
 """Anomaly tables: flagged stretches of track from stiffness and simulated wheel loads.
 
-Five kinds (schemas.warehouse.ANOMALIES), one module each, thresholds and their sources in
+Six kinds (schemas.warehouse.ANOMALIES), one module each, thresholds and their sources in
 ``pipeline/thresholds.toml`` (one section a kind):
 
 * ``soft_track``: 100 m running mean of the modulus ``u`` (per rail) at most 14 MPa.
+* ``short_soft_spot``: a 20-100 m stretch whose 20 m mean of ``u`` is at most 0.4 of the
+  running median of ``u`` over the 400 m around it.
 * ``stiffness_transition``: the median KE over 6 m on one side of a point is at least 1.5 times
   the median over 6 m on the other side.
 * ``high_dynamic_load``: ``Q >= Q_static + 90 kN`` (measured-stiffness run).

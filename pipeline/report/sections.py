@@ -29,7 +29,8 @@ from pipeline.report.seed import SeedPlot
 from pipeline.survey import M_PER_MI
 
 SEVERITY_ORDER = ("high", "medium", "low")
-LOWER_IS_WORSE = frozenset({"soft_track", "wheel_unloading"})  # value below threshold is bad
+# a value below the threshold is bad
+LOWER_IS_WORSE = frozenset({"soft_track", "short_soft_spot", "wheel_unloading"})
 WINDOW_PAD_M = 60.0  # wheel-load plot: anomaly stretch +- this
 MIN_WINDOW_M = 200.0  # and at least this wide, so the load's build-up and ring-down show
 MAX_WORST = 6  # wheel-load figures at most, whatever --worst asks
