@@ -203,9 +203,10 @@ def test_short_soft_spot_is_relative_to_the_track_around_it(th):
     rail is flagged over the union of the 20 m windows at or under the ratio (bins 100-103 at
     12 MPa: only the windows wholly inside, centres 1010-1030 m, so exactly 1000-1040 m; a
     window half on the spot averages 36 MPa, 0.6), with the ratio as its value; a 40 m spot
-    at 30 MPa (0.5) on the right is not; a 200 m stretch at 12 MPa is a formation's, left to soft_track (max_length 100 m); and the same 40 m spot on stiff
-    track (120 MPa around, 24 MPa in it: soft_track's 14 MPa never reached) is found, which
-    the absolute rule cannot do."""
+    at 30 MPa (0.5) on the right is not; a 200 m stretch at 12 MPa is a formation's, left to
+    soft_track (max_length 100 m); and the same 40 m spot on stiff track (120 MPa around,
+    24 MPa in it: soft_track's 14 MPa never reached) is found, which the absolute rule
+    cannot do."""
     u_l, u_r = np.full(300, 60.0), np.full(300, 60.0)
     u_l[100:104] = 12.0
     u_r[100:104] = 30.0
