@@ -32,8 +32,24 @@ def fresh(tmp_path_factory) -> dict:
 
 @pytest.mark.parametrize("part", ["samples", "variants"])
 def test_published_rows_equal_the_reference(fresh, part):
+    """Bit for bit where the reference was made with these libraries and this CPU; elsewhere
+    (a user's clone) the non-float columns exactly and each float column's moments to a
+    relative 1e-7: a fastmath kernel's last bits may differ, a changed number does not hide.
+    Never skipped."""
     ref = json.loads(REFERENCE.read_text())
-    if ref["environment"] != environment():
-        pytest.skip(f"reference made with {ref['environment']}, this is {environment()}: "
-                    "floats are comparable bit for bit on the same libraries and CPU only")
-    assert differences(fresh[part], ref[part]) == []
+    exact = ref["environment"] == environment()
+    assert differences(fresh[part], ref[part], exact=exact) == []
+
+
+def test_the_near_comparison_catches_a_changed_number(fresh):
+    """The comparison a user's clone makes (moments, ``exact=False``) fails on one published
+    float moved by 1e-5 relative, and passes the reference itself."""
+    ref = json.loads(REFERENCE.read_text())["samples"]
+    assert differences(fresh["samples"], ref, exact=False) == []
+    view = next(v for v, d in ref.items() if d.get("moments"))
+    col = next(iter(ref[view]["moments"]))
+    bumped = json.loads(json.dumps(ref))
+    m = bumped[view]["moments"][col]
+    m[1] = m[1] * (1 + 1e-5) + 1e-5
+    assert differences(fresh["samples"], bumped, exact=False) == [
+        f"{view}: rows differ (columns {col})"]

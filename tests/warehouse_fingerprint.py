@@ -121,10 +121,28 @@ def fingerprint(warehouse: Path) -> dict[str, dict]:
             df = _normalise(con.sql(f'select * from "{view}"').pl())
             df = df.sort(df.columns, nulls_last=True) if df.height else df
             out[view] = {"rows": df.height, "sha256": _digest(df.iter_rows()),
-                         "columns": {c: _digest(df[c].to_list()) for c in df.columns}}
+                         "columns": {c: _digest(df[c].to_list()) for c in df.columns},
+                         "moments": moments(df)}
         return out
     finally:
         con.close()
+
+
+def moments(df: pl.DataFrame) -> dict[str, list]:
+    """Per float column: nulls, sum, sum of squares, least and largest value, and the sum
+    weighted by the row's rank in the sorted order (a value moved to another row shows):
+    what is compared, to a relative 1e-7, where the environment differs and the last bits
+    of the floats may too."""
+    out = {}
+    rank = pl.int_range(1, pl.len() + 1).cast(pl.Float64)
+    for c, dtype in df.schema.items():
+        if dtype.is_float():
+            x = pl.col(c).fill_nan(None)
+            row = df.select(x.null_count().cast(pl.Float64).alias("n"), x.sum().alias("s"),
+                            (x * x).sum().alias("q"), x.min().alias("lo"),
+                            x.max().alias("hi"), (x * rank).sum().alias("w")).row(0)
+            out[c] = [None if v is None else float(v) for v in row]
+    return out
 
 
 def environment() -> dict[str, str]:
@@ -139,8 +157,12 @@ def environment() -> dict[str, str]:
             "cpu": llvmlite.binding.get_host_cpu_name()}
 
 
-def differences(new: dict, ref: dict) -> list[str]:
-    """What differs, one line per view (its row count, or the columns whose values differ)."""
+def differences(new: dict, ref: dict, exact: bool = True) -> list[str]:
+    """What differs, one line per view (its row count, or the columns whose values differ).
+    ``exact``: every value bit for bit (the same libraries and CPU); else the columns that are
+    not floats exactly, and the floats' moments to a relative 1e-7 (``moments``)."""
+    if not exact:
+        return _differences_near(new, ref)
     out = []
     for view in sorted(set(new) | set(ref)):
         a, b = new.get(view), ref.get(view)
@@ -152,6 +174,32 @@ def differences(new: dict, ref: dict) -> list[str]:
             cols = sorted(c for c in set(a["columns"]) | set(b["columns"])
                           if a["columns"].get(c) != b["columns"].get(c))
             out.append(f"{view}: rows differ (columns {', '.join(cols) or 'order'})")
+    return out
+
+
+def _differences_near(new: dict, ref: dict, rtol: float = 1e-7) -> list[str]:
+    import math
+
+    out = []
+    for view in sorted(set(new) | set(ref)):
+        a, b = new.get(view), ref.get(view)
+        if a is None or b is None:
+            out.append(f"{view}: {'missing' if a is None else 'new'} view")
+            continue
+        if a["rows"] != b["rows"]:
+            out.append(f"{view}: {a['rows']} rows, reference {b['rows']}")
+            continue
+        floats = set(b.get("moments", {}))
+        cols = [c for c in sorted(set(a["columns"]) | set(b["columns"]))
+                if c not in floats and a["columns"].get(c) != b["columns"].get(c)]
+        for c in sorted(floats):
+            x, y = a.get("moments", {}).get(c), b["moments"][c]
+            if x is None or any((u is None) != (v is None) or (
+                    u is not None and not math.isclose(u, v, rel_tol=rtol, abs_tol=1e-12))
+                    for u, v in zip(x, y, strict=True)):
+                cols.append(c)
+        if cols:
+            out.append(f"{view}: rows differ (columns {', '.join(sorted(cols))})")
     return out
 
 
