@@ -215,7 +215,7 @@ def test_short_soft_spot_is_relative_to_the_track_around_it(th):
     spot = out.filter(pl.col("kind") == "short_soft_spot")
     assert spot.height == 1, spot
     row = spot.row(0, named=True)
-    assert row["rail"] == "L" and row["severity"] == "high" and row["unit"] == "u/u_local"
+    assert row["rail"] == "L" and row["severity"] == "high" and row["unit"] == "ratio"
     assert _m(row["milepost_start"]) == pytest.approx(1000.0, abs=1e-6)
     assert _m(row["milepost_end"]) == pytest.approx(1040.0, abs=1e-6)
     assert row["value"] == pytest.approx(0.2) and row["threshold"] == 0.4

@@ -102,3 +102,14 @@ def complete_bins_fast(binned: pl.DataFrame) -> pl.DataFrame:
             "bin": grid, "u_MPa": pl.Series("u_MPa", u_grid, nan_to_null=True),
             "s_m": (grid.astype(float) + 0.5) * BIN_M + offset}))
     return pl.concat(frames)
+
+
+def within_bins(st: pl.DataFrame, bins: pl.DataFrame) -> pl.DataFrame:
+    """Stretches ``st`` (``s_lo_m``, ``s_hi_m``, m) cut to the measured extent of the 10 m
+    ``bins`` of their survey (a flagged window's centre stands for its whole window, which
+    may reach past the line's first or last bin)."""
+    ends = bins.group_by(KEYS).agg(lo=pl.col("s_m").min() - 0.5 * BIN_M,
+                                   hi=pl.col("s_m").max() + 0.5 * BIN_M)
+    return st.join(ends, on=KEYS, how="left").with_columns(
+        s_lo_m=pl.max_horizontal("s_lo_m", "lo"), s_hi_m=pl.min_horizontal("s_hi_m", "hi")
+    ).drop("lo", "hi")

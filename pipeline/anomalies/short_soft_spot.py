@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import polars as pl
 
-from pipeline.anomalies.bins import BIN_M
+from pipeline.anomalies.bins import BIN_M, within_bins
 from pipeline.anomalies.stretches import KEYS, stretches
 from pipeline.anomalies.thresholds import Threshold, entry
 
@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from pipeline.anomalies.thresholds import Thresholds
 
 KIND = "short_soft_spot"
-UNIT = "u/u_local"
+UNIT = "ratio"
 ROUTE = "stiffness"
 
 
@@ -33,14 +33,14 @@ ROUTE = "stiffness"
 class Limits:
     """[short_soft_spot] of thresholds.toml."""
 
-    ratio_max: Threshold = entry("u/u_local")
+    ratio_max: Threshold = entry("ratio")
     window: Threshold = entry("m")
     context: Threshold = entry("m")
     min_length: Threshold = entry("m")
     max_length: Threshold = entry("m")
     merge_gap: Threshold = entry("m")
-    medium: Threshold = entry("u/u_local")
-    high: Threshold = entry("u/u_local")
+    medium: Threshold = entry("ratio")
+    high: Threshold = entry("ratio")
 
     def checks(self) -> list[tuple[bool, str]]:
         return [(0 < self.high.value <= self.medium.value <= self.ratio_max.value < 1,
@@ -91,10 +91,6 @@ def short_soft_spots(bins: pl.DataFrame, th: Thresholds) -> pl.DataFrame:
                    min_length_m=c.min_length.value)
     if st.height == 0:
         return st
-    ends = bins.group_by(KEYS).agg(lo=pl.col("s_m").min() - 0.5 * BIN_M,
-                                   hi=pl.col("s_m").max() + 0.5 * BIN_M)
-    st = st.join(ends, on=KEYS, how="left").with_columns(
-        s_lo_m=pl.max_horizontal("s_lo_m", "lo"), s_hi_m=pl.min_horizontal("s_hi_m", "hi")
-    ).drop("lo", "hi")
-    return st.filter(pl.col("s_hi_m") - pl.col("s_lo_m") <= c.max_length.value + 1e-9)
+    long = pl.col("s_hi_m") - pl.col("s_lo_m") > c.max_length.value + 1e-9
+    return within_bins(st, bins).filter(~long)
 

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import polars as pl
 
-from pipeline.anomalies.bins import BIN_M
+from pipeline.anomalies.bins import BIN_M, within_bins
 from pipeline.anomalies.stretches import KEYS, stretches
 from pipeline.anomalies.thresholds import Threshold, entry
 
@@ -84,8 +84,4 @@ def soft_track_stretches(bins: pl.DataFrame, th: Thresholds) -> pl.DataFrame:
     st = stretches(samples, ["rail"], merge_gap_m=c.merge_gap.value, extend_m=0.5 * n * BIN_M)
     if st.height == 0:
         return st
-    ends = bins.group_by(KEYS).agg(lo=pl.col("s_m").min() - 0.5 * BIN_M,
-                                   hi=pl.col("s_m").max() + 0.5 * BIN_M)
-    return st.join(ends, on=KEYS, how="left").with_columns(
-        s_lo_m=pl.max_horizontal("s_lo_m", "lo"), s_hi_m=pl.min_horizontal("s_hi_m", "hi")
-    ).drop("lo", "hi")
+    return within_bins(st, bins)

@@ -227,20 +227,31 @@ def scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.ndarray
             # the start bin i
             a += correlate(np.pad(E[c], (R, k.size)), k, mode="valid")[:n]
             b += correlate(np.pad(grid.W[c], (R, k.size)), k ** 2, mode="valid")[:n]
-        # a start whose kernel has lost half its rows (dropouts, the line's ends, a void
-        # explained away) cannot be judged: its few rows would be divided by a small b
-        ok = b > 0.5 * float(np.median(b[b > 0])) if np.any(b > 0) else np.zeros(n, bool)
-        s = np.where(ok, a / np.sqrt(2.0 * np.where(ok, b, 1.0)), 0.0)
-        # the null's centre and upper spread from the line itself: median, and the 90 %
-        # quantile's distance above it over N(0, 1)'s (1.2816); an energy sum is skewed to the
-        # right, which a symmetric spread (the MAD) would understate, and voids are sparse
-        # (a few % of the starts), which leaves these two quantiles to the null
-        centre = float(np.median(s[ok])) if ok.any() else 0.0
-        spread = (float(np.quantile(s[ok], 0.9)) - centre) / 1.2816 if ok.any() else 1.0
-        T = (s - centre) / spread if spread > 0 else np.zeros(n)
+        ok, s, T, _, _ = normalised(a, 2.0 * b, b)
         amp = np.sqrt(np.maximum(a, 0.0) / np.where(ok, b, np.inf))
-        out[kind] = (np.where(ok, T, 0.0), np.where(ok, amp, 0.0))
+        out[kind] = (T, np.where(ok, amp, 0.0))
     return out
+
+
+def normalised(a: np.ndarray, var: np.ndarray, b: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """A filter's statistic per start, ``s = a / sqrt(var)``, and ``T``, ``s`` centred and
+    scaled by the line's own null: returns ``(ok, s, T, centre, spread)``.
+
+    A start whose kernel has lost half its rows (``b``, the kernel's weight there, under half
+    its median: dropouts, the line's ends, a void explained away) cannot be judged (``ok``
+    false, ``T`` 0): its few rows would be divided by a small weight. The null's centre and
+    upper spread come from the line itself: the median, and the 90 % quantile's distance above
+    it over N(0, 1)'s (1.2816). An energy sum is skewed to the right, which a symmetric spread
+    (the MAD) would understate, and voids are sparse (a few % of the starts), which leaves
+    these two quantiles to the null."""
+    n = a.size
+    ok = b > 0.5 * float(np.median(b[b > 0])) if np.any(b > 0) else np.zeros(n, bool)
+    s = np.where(ok, a / np.sqrt(np.where(ok, var, 1.0)), 0.0)
+    centre = float(np.median(s[ok])) if ok.any() else 0.0
+    spread = (float(np.quantile(s[ok], 0.9)) - centre) / 1.2816 if ok.any() else 1.0
+    T = (s - centre) / spread if spread > 0 else np.zeros(n)
+    return ok, s, np.where(ok, T, 0.0), centre, spread
 
 
 class Waveform(NamedTuple):
@@ -282,16 +293,11 @@ def signed_scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.
                 continue
             a += correlate(np.pad(ZW[c], (R, t[c].size)), t[c], mode="valid")[:n]
             b += correlate(np.pad(grid.W[c], (R, t[c].size)), t[c] ** 2, mode="valid")[:n]
-        ok = b > 0.5 * float(np.median(b[b > 0])) if np.any(b > 0) else np.zeros(n, bool)
-        s = np.where(ok, a / np.sqrt(np.where(ok, b, 1.0)), 0.0)
-        centre = float(np.median(s[ok])) if ok.any() else 0.0
-        spread = (float(np.quantile(s[ok], 0.9)) - centre) / 1.2816 if ok.any() else 1.0
-        T = (s - centre) / spread if spread > 0 else np.zeros(n)
+        ok, s, T, centre, spread = normalised(a, b, b)
         # a void of amplitude x adds x sqrt(b) to the raw statistic at its start
         reach = centre + SIGNED_THRESHOLD * spread
         limit = reach / float(np.sqrt(np.median(b[ok]))) if ok.any() else np.inf
-        out[kind] = Waveform(np.where(ok, T, 0.0), np.where(ok, a / np.where(ok, b, np.inf), 0.0),
-                             s, limit)
+        out[kind] = Waveform(T, np.where(ok, a / np.where(ok, b, np.inf), 0.0), s, limit)
     return out
 
 
