@@ -244,7 +244,8 @@ ANOMALIES = Table(
     partition_by=PARTS,
     description="Flagged stretches; thresholds and their sources in pipeline/thresholds.toml.",
     extra={"bounds": "`value` by `unit`: MPa (soft track, a 100 m mean of u) in [1, 200]; "
-           "ratio (a transition, two medians of KE) in [1, 500]; kN (loads) in [-100, 2000]"},
+           "ratio (a transition, two medians of KE) in [1, 500]; u/u_local (a short soft "
+           "spot, its u over the local median) in [0, 1]; kN (loads) in [-100, 2000]"},
     columns=(
         _SID,
         _LID,
@@ -263,6 +264,10 @@ ANOMALIES = Table(
                description="how far past the threshold"),
         Column("feature", dtype="str", nullable=True,
                description="nearest geometry feature (kind name), if any within reach"),
+        Column("feature_kind", dtype="str", nullable=True,
+               description="that feature's kind (joins features.kind)"),
+        Column("feature_name", dtype="str", nullable=True,
+               description="that feature's name (joins features.name)"),
         Column("feature_distance_m", unit="m", nullable=True, min=0.0,
                description="distance to that feature (0 = inside it)"),
     ),

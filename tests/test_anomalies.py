@@ -161,6 +161,24 @@ def _bins(u_left, u_right=None, survey="S1"):
     return pl.concat(rows)
 
 
+def test_an_anomaly_names_its_feature_in_columns_that_join_the_features_view(th):
+    """The nearest feature's kind and name are columns of their own (the label "curve CURVE-1
+    1.2deg R" cannot be joined): a soft stretch inside a curve names it, kind and name equal to
+    the features row's, so ``anomalies join features using (kind, name)`` finds it; a stretch
+    with no feature in reach has none."""
+    u = np.full(200, 30.0)
+    u[60:75] = 10.0
+    feats = _features([("curve", "CURVE-1 1.2deg R", 550.0, 800.0)])
+    row = stiffness_anomalies(_bins(u), feats, th, model_run_id="r").filter(
+        pl.col("kind") == "soft_track").row(0, named=True)
+    assert row["feature"] == "curve CURVE-1 1.2deg R"
+    assert (row["feature_kind"], row["feature_name"]) == ("curve", "CURVE-1 1.2deg R")
+    far = _features([("switch", "SW-9", 1900.0, 1920.0)])
+    row = stiffness_anomalies(_bins(u), far, th, model_run_id="r").filter(
+        pl.col("kind") == "soft_track").row(0, named=True)
+    assert row["feature_kind"] is None and row["feature_name"] is None
+
+
 def test_soft_track_extent_and_minimum_match_the_running_mean_closed_form(th):
     # bins 60..74 (s = 600-750 m) at 10 MPa in 30 MPa track. A 100 m window overlapping the
     # soft stretch by L m averages 30 - 0.2 L <= 14 for L >= 80 m: centres 630-720 m, so the
@@ -215,7 +233,7 @@ def test_short_soft_spot_is_relative_to_the_track_around_it(th):
     spot = out.filter(pl.col("kind") == "short_soft_spot")
     assert spot.height == 1, spot
     row = spot.row(0, named=True)
-    assert row["rail"] == "L" and row["severity"] == "high" and row["unit"] == "ratio"
+    assert row["rail"] == "L" and row["severity"] == "high" and row["unit"] == "u/u_local"
     assert _m(row["milepost_start"]) == pytest.approx(1000.0, abs=1e-6)
     assert _m(row["milepost_end"]) == pytest.approx(1040.0, abs=1e-6)
     assert row["value"] == pytest.approx(0.2) and row["threshold"] == 0.4

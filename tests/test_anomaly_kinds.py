@@ -29,7 +29,7 @@ def test_the_kinds_are_the_sections_of_thresholds_toml_in_order():
 @pytest.mark.parametrize("kind", KINDS, ids=lambda k: k.KIND)
 def test_a_kind_module_declares_what_the_routes_and_the_loader_use(kind):
     assert kind.__name__ == f"pipeline.anomalies.{kind.KIND}"
-    assert kind.ROUTE in ("stiffness", "loads") and kind.UNIT in ("MPa", "ratio", "kN")
+    assert kind.ROUTE in ("stiffness", "loads") and kind.UNIT in ("MPa", "ratio", "u/u_local", "kN")
     limits = getattr(anomalies.load_thresholds(), kind.KIND)
     assert isinstance(limits, kind.Limits)
     for f in fields(kind.Limits):  # every entry with the unit the file must give it in

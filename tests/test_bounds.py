@@ -23,6 +23,7 @@ from schemas.warehouse import KE_MAX, KE_MIN, U_MAX_MPA, U_MIN_MPA, WAREHOUSE_TA
 SAMPLES = Path(__file__).resolve().parent.parent / "data_samples"
 # conditional bounds of anomalies.value by unit (schemas.warehouse.ANOMALIES.extra["bounds"])
 ANOMALY_VALUE = {"MPa": (U_MIN_MPA, U_MAX_MPA), "ratio": (1.0, KE_MAX / KE_MIN),
+                 "u/u_local": (0.0, 1.0),
                  "kN": (-100.0, 2000.0)}
 
 

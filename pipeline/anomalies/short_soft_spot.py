@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from pipeline.anomalies.thresholds import Thresholds
 
 KIND = "short_soft_spot"
-UNIT = "ratio"
+UNIT = "u/u_local"
 ROUTE = "stiffness"
 
 
@@ -33,14 +33,14 @@ ROUTE = "stiffness"
 class Limits:
     """[short_soft_spot] of thresholds.toml."""
 
-    ratio_max: Threshold = entry("ratio")
+    ratio_max: Threshold = entry("u/u_local")
     window: Threshold = entry("m")
     context: Threshold = entry("m")
     min_length: Threshold = entry("m")
     max_length: Threshold = entry("m")
     merge_gap: Threshold = entry("m")
-    medium: Threshold = entry("ratio")
-    high: Threshold = entry("ratio")
+    medium: Threshold = entry("u/u_local")
+    high: Threshold = entry("u/u_local")
 
     def checks(self) -> list[tuple[bool, str]]:
         return [(0 < self.high.value <= self.medium.value <= self.ratio_max.value < 1,

@@ -123,8 +123,10 @@ def finish(st: pl.DataFrame, kind: str, unit: str, medium: float, high: float,
                                      out["milepost_end"].to_numpy()[rows], feats,
                                      reach_m=th.feature.reach.value, tie_m=th.feature.tie.value)
             labels[rows], dist[rows] = lab, d
-    out = out.with_columns(
-        feature=pl.Series(labels.tolist(), dtype=pl.String),
+    label = pl.Series(labels.tolist(), dtype=pl.String)
+    out = out.with_columns(  # a label is "<kind> <name>": kinds have no spaces
+        feature=label, feature_kind=label.str.split_exact(" ", 1).struct.field("field_0"),
+        feature_name=label.str.splitn(" ", 2).struct.field("field_1"),
         feature_distance_m=pl.Series(dist).fill_nan(None),
     )
     return wh.ANOMALIES.conform(out)
