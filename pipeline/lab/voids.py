@@ -206,31 +206,36 @@ def scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.ndarray
     upper spread over the line (the null whatever the noise's colour and the model's
     remaining error); the amplitude
     ``sqrt(max(a, 0) / b)`` is the void's size relative to the comb's tooth."""
-    from scipy.signal import correlate
-
-    R = int(reach_m)
-    n = grid.Z.shape[1]
     w = max(1, int(round(smooth_m)))
     E = grid.W * (grid.Z ** 2 - 1.0)
     out = {}
     for kind, t in temps.items():
-        a = np.zeros(n)
-        b = np.zeros(n)
-        for c in np.flatnonzero(use):
-            if not np.any(t[c]):
-                continue
-            # a pass's h responds where the sensor is over the void (the local basin: its
-            # extent is the void's, which fixes the length); loads are smoothed (above)
-            wc = 1 if grid.units[c] == "mm" else w
-            k = np.convolve(t[c] ** 2, np.ones(wc) / wc, mode="same")
-            # a[i] = sum_j E[i - R + j] k[j]: the kernel's first offset is R bins before
-            # the start bin i
-            a += correlate(np.pad(E[c], (R, k.size)), k, mode="valid")[:n]
-            b += correlate(np.pad(grid.W[c], (R, k.size)), k ** 2, mode="valid")[:n]
+        # a pass's h responds where the sensor is over the void (the local basin: its
+        # extent is the void's, which fixes the length); loads are smoothed (above)
+        kernels = {c: np.convolve(t[c] ** 2, np.ones(wc) / wc, mode="same")
+                   for c in np.flatnonzero(use) if np.any(t[c])
+                   for wc in [1 if grid.units[c] == "mm" else w]}
+        a, b = filter_sums(E, grid.W, kernels, reach_m)
         ok, s, T, _, _ = normalised(a, 2.0 * b, b)
         amp = np.sqrt(np.maximum(a, 0.0) / np.where(ok, b, np.inf))
         out[kind] = (T, np.where(ok, amp, 0.0))
     return out
+
+
+def filter_sums(X: np.ndarray, W: np.ndarray, kernels: dict[int, np.ndarray],
+                reach_m: float = REACH_M) -> tuple[np.ndarray, np.ndarray]:
+    """A filter slid along the line, per start bin ``i``: ``a[i] = sum_c sum_j X[c, i - R + j]
+    k_c[j]`` and ``b[i]`` the same of ``W`` against ``k_c^2`` (``kernels``: channel ->
+    kernel, its first offset ``R = reach_m`` bins before the start; ``X``, ``W``: (C, n))."""
+    from scipy.signal import correlate
+
+    R = int(reach_m)
+    n = X.shape[1]
+    a, b = np.zeros(n), np.zeros(n)
+    for c, k in kernels.items():
+        a += correlate(np.pad(X[c], (R, k.size)), k, mode="valid")[:n]
+        b += correlate(np.pad(W[c], (R, k.size)), k ** 2, mode="valid")[:n]
+    return a, b
 
 
 def normalised(a: np.ndarray, var: np.ndarray, b: np.ndarray
@@ -279,20 +284,11 @@ def signed_scan(grid: Grid, temps: dict[tuple[str, float], np.ndarray], use: np.
     with the gap, the energy's with its square) and it places the void's start; where the
     waveform is wrong (another car, sharper edges) the energy filter still finds the void,
     so both are kept (:func:`peaks`)."""
-    from scipy.signal import correlate
-
-    R = int(reach_m)
-    n = grid.Z.shape[1]
     ZW = grid.W * grid.Z
     out = {}
     for kind, t in temps.items():
-        a = np.zeros(n)
-        b = np.zeros(n)
-        for c in np.flatnonzero(use):
-            if not np.any(t[c]):
-                continue
-            a += correlate(np.pad(ZW[c], (R, t[c].size)), t[c], mode="valid")[:n]
-            b += correlate(np.pad(grid.W[c], (R, t[c].size)), t[c] ** 2, mode="valid")[:n]
+        kernels = {c: t[c] for c in np.flatnonzero(use) if np.any(t[c])}
+        a, b = filter_sums(ZW, grid.W, kernels, reach_m)
         ok, s, T, centre, spread = normalised(a, b, b)
         # a void of amplitude x adds x sqrt(b) to the raw statistic at its start
         reach = centre + SIGNED_THRESHOLD * spread
